@@ -1,0 +1,1 @@
+"""Pure computation: no UI, no devices, no threads of its own, no clock reads."""
