@@ -1,0 +1,519 @@
+"""CT loaders: DICOM folders and zips, NIfTI/NRRD/MHA, and every refusal."""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import stat
+import struct
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pydicom
+import pytest
+import SimpleITK as sitk
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from app.pipeline._safe_zip import extract_zip_safely
+from app.pipeline.volume import CTLoadError, load_ct
+from tests.pipeline.dicom_factory import (
+    SeriesGeometry,
+    SeriesUids,
+    make_bogus_jpeg2000,
+    oblique_iop,
+    random_stored,
+    write_series,
+)
+
+GEOM = SeriesGeometry()
+
+
+def _series(folder: Path, geom: SeriesGeometry = GEOM, seed: int = 0, **kw) -> tuple:
+    stored = random_stored(geom.shape, seed=seed)
+    return stored, write_series(folder, stored, geom, seed=seed, **kw)
+
+
+def _zip_folder(folder: Path, zpath: Path, sub: str = "study/series1/") -> Path:
+    with zipfile.ZipFile(zpath, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr(sub, "")
+        for f in sorted(folder.iterdir()):
+            z.write(f, sub + f.name)
+    return zpath
+
+
+# --- DICOM: loading -------------------------------------------------------------------------
+
+
+def test_series_loads_bit_exact_ordered_by_position(tmp_path: Path) -> None:
+    stored, paths = _series(tmp_path / "s")
+    vol = load_ct(tmp_path / "s")
+    assert vol.shape == GEOM.shape
+    assert vol.hu.dtype == np.int16
+    np.testing.assert_array_equal(vol.hu, stored.astype(np.int32) - 1024)
+    np.testing.assert_allclose(vol.ct_T_ijk, GEOM.ct_T_ijk(), atol=1e-9)
+    np.testing.assert_allclose(vol.spacing_mm, [0.5, 0.75, 2.5])
+    # file names and InstanceNumbers disagree with geometry, so passing means k follows IPP
+    assert [p.name for p in paths] != sorted(p.name for p in paths)
+    numbers = [int(pydicom.dcmread(p, stop_before_pixels=True).InstanceNumber) for p in paths]
+    assert numbers != sorted(numbers)
+    info = vol.info
+    assert (info.source_format, info.modality, info.n_files) == ("dicom", "CT", 8)
+    assert info.source_path == str(tmp_path / "s")
+    assert info.patient_name == "Test^Phantom" and info.patient_id == "SYN001"
+    assert info.study_date == "20240102" and info.manufacturer == "SynthCo"
+    assert info.convolution_kernel == "B30f\\LUNG"
+    assert info.slice_thickness_mm == 2.5
+    assert info.series_instance_uid and info.frame_of_reference_uid and info.study_instance_uid
+    assert info.notes == ()
+
+
+def test_oblique_orientation_gives_ct_T_ijk_from_iop_ipp(tmp_path: Path) -> None:
+    geom = SeriesGeometry(iop=oblique_iop(25.0, 15.0), origin=(12.5, -40.0, 100.0))
+    _series(tmp_path, geom)
+    vol = load_ct(tmp_path)
+    np.testing.assert_allclose(vol.ct_T_ijk, geom.ct_T_ijk(), atol=1e-6)
+    corners = vol.ijk_to_ct([[0, 0, k] for k in range(geom.shape[2])])
+    np.testing.assert_allclose(corners, geom.positions(), atol=1e-6)
+
+
+def test_signed_pixels_and_fractional_rescale_give_float32(tmp_path: Path) -> None:
+    stored = random_stored(GEOM.shape, seed=3, signed=True)
+    write_series(tmp_path, stored, GEOM, rescale=(0.5, -10.25))
+    vol = load_ct(tmp_path)
+    assert vol.hu.dtype == np.float32
+    np.testing.assert_array_equal(vol.hu, stored.astype(np.float64) * 0.5 - 10.25)
+
+
+def test_per_slice_rescale_is_applied(tmp_path: Path) -> None:
+    stored = random_stored(GEOM.shape, seed=4)
+
+    def intercept(k: int, ds: pydicom.Dataset) -> None:
+        ds.RescaleIntercept = -1000 - k
+
+    write_series(tmp_path, stored, GEOM, tweak=intercept)
+    vol = load_ct(tmp_path)
+    assert vol.hu.dtype == np.int16
+    expected = stored.astype(np.int32) - 1000 - np.arange(GEOM.shape[2])
+    np.testing.assert_array_equal(vol.hu, expected)
+
+
+def test_nested_folders_and_non_dicom_files(tmp_path: Path) -> None:
+    stored, _ = _series(tmp_path / "a" / "b")
+    (tmp_path / "README.txt").write_text("not dicom\n")
+    (tmp_path / "a" / "notes.bin").write_bytes(b"\x08\x00 junk that is not a data set" * 3)
+    vol = load_ct(tmp_path)
+    np.testing.assert_array_equal(vol.hu, stored.astype(np.int32) - 1024)
+    assert any("ignored 2" in n for n in vol.info.notes)
+
+
+def test_preamble_less_files_are_read(tmp_path: Path) -> None:
+    stored, paths = _series(tmp_path)
+    for p in paths[:3]:  # old-style files: no preamble, no DICM, no file meta
+        ds = pydicom.dcmread(p)
+        ds.preamble = None
+        del ds.file_meta
+        ds.save_as(p, implicit_vr=True, little_endian=True, enforce_file_format=False)
+    assert paths[0].read_bytes()[128:132] != b"DICM"
+    vol = load_ct(tmp_path)
+    np.testing.assert_array_equal(vol.hu, stored.astype(np.int32) - 1024)
+
+
+def test_two_series_default_most_slices_with_note_and_by_uid(tmp_path: Path) -> None:
+    small = SeriesGeometry(shape=(16, 12, 6))
+    study = SeriesUids()
+    big_uids, small_uids = SeriesUids(study=study.study), SeriesUids(study=study.study)
+    big, _ = _series(tmp_path, prefix="A", uids=big_uids, description="big")
+    little, _ = _series(tmp_path, small, seed=1, prefix="B", uids=small_uids, description="sm")
+    vol = load_ct(tmp_path)
+    assert vol.info.series_instance_uid == big_uids.series
+    assert vol.shape == (16, 12, 8)
+    (note,) = vol.info.notes
+    assert big_uids.series in note and "among 2 series" in note and "8 slices" in note
+    assert small_uids.series in note and "6 slices" in note and "'sm'" in note
+    chosen = load_ct(tmp_path, series_uid=small_uids.series)
+    np.testing.assert_array_equal(chosen.hu, little.astype(np.int32) - 1024)
+    with pytest.raises(CTLoadError, match=r"series 1\.2\.3 not found; available: .*8 slices"):
+        load_ct(tmp_path, series_uid="1.2.3")
+
+
+# --- DICOM: refusals ------------------------------------------------------------------------
+
+
+def test_non_ct_modality_refused(tmp_path: Path) -> None:
+    _series(tmp_path, modality="MR")
+    with pytest.raises(CTLoadError, match="non-CT modality MR"):
+        load_ct(tmp_path)
+
+
+def test_given_uid_of_non_ct_series_refused(tmp_path: Path) -> None:
+    uids = SeriesUids()
+    _series(tmp_path, prefix="A")
+    _series(tmp_path, prefix="B", modality="PT", uids=uids)
+    with pytest.raises(CTLoadError, match="non-CT modality PT"):
+        load_ct(tmp_path, series_uid=uids.series)
+
+
+def test_missing_slices_refused_naming_neighbours(tmp_path: Path) -> None:
+    pos = np.delete(SeriesGeometry(shape=(16, 12, 9)).positions(), 4, axis=0)
+    _, paths = _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match=r"missing slices: a gap of 5\.000 mm") as err:
+        load_ct(tmp_path)
+    assert err.value.files == (str(paths[3]), str(paths[4]))
+    assert paths[3].name in str(err.value) and paths[4].name in str(err.value)
+
+
+def test_non_uniform_spacing_refused(tmp_path: Path) -> None:
+    pos = GEOM.positions()
+    pos[5:, 2] += 0.3  # one step of 2.8 mm among 2.5 mm steps
+    _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match=r"non-uniform slice spacing: steps range from 2\.5"):
+        load_ct(tmp_path)
+
+
+def test_inconsistent_orientation_refused(tmp_path: Path) -> None:
+    def rotate(k: int, ds: pydicom.Dataset) -> None:
+        if k == 3:
+            ds.ImageOrientationPatient = list(oblique_iop(1.0, 0.0))
+
+    _, paths = _series(tmp_path, tweak=rotate)
+    with pytest.raises(CTLoadError, match="inconsistent orientation") as err:
+        load_ct(tmp_path)
+    assert paths[3].name in str(err.value)
+
+
+def test_inconsistent_pixel_spacing_refused(tmp_path: Path) -> None:
+    def spacing(k: int, ds: pydicom.Dataset) -> None:
+        if k == 2:
+            ds.PixelSpacing = [0.75, 0.6]
+
+    _series(tmp_path, tweak=spacing)
+    with pytest.raises(CTLoadError, match="inconsistent PixelSpacing"):
+        load_ct(tmp_path)
+
+
+def test_gantry_tilt_from_geometry_refused(tmp_path: Path) -> None:
+    tilt = np.radians(12.0)  # positions step along y as well as z: a sheared stack
+    k = np.arange(GEOM.shape[2])[:, None]
+    pos = np.asarray(GEOM.origin) + k * 2.5 * np.array([0.0, np.sin(tilt), np.cos(tilt)])
+    _series(tmp_path, positions=pos)
+    with pytest.raises(
+        CTLoadError, match=r"gantry tilt of 12\.00 degrees.*resampling tilted series is not"
+    ):
+        load_ct(tmp_path)
+
+
+def test_gantry_tilt_tag_refused(tmp_path: Path) -> None:
+    def tag(k: int, ds: pydicom.Dataset) -> None:
+        ds.GantryDetectorTilt = 7.5
+
+    _series(tmp_path, tweak=tag)
+    with pytest.raises(CTLoadError, match=r"gantry tilt of 7\.5 degrees \(GantryDetectorTilt"):
+        load_ct(tmp_path)
+
+
+def test_undecodable_compressed_transfer_syntax_refused(tmp_path: Path) -> None:
+    def j2k(k: int, ds: pydicom.Dataset) -> None:
+        if k == 0:
+            make_bogus_jpeg2000(ds)
+
+    _, paths = _series(tmp_path, tweak=j2k)
+    pattern = (
+        r"cannot decode pixel data in transfer syntax JPEG 2000 Image Compression \(Lossless "
+        r"Only\) \(1\.2\.840\.10008\.1\.2\.4\.90\).*pip install pylibjpeg pylibjpeg-openjpeg"
+    )
+    with pytest.raises(CTLoadError, match=pattern) as err:
+        load_ct(tmp_path)
+    assert err.value.path == str(paths[0])
+
+
+def test_corrupt_and_truncated_files_all_listed(tmp_path: Path) -> None:
+    _, paths = _series(tmp_path)
+    data = paths[1].read_bytes()
+    paths[1].write_bytes(data[:-100])  # pixel data cut short
+    paths[4].write_bytes(data[:600])  # cut right after the header
+    paths[6].write_bytes(b"\0" * 128 + b"DICM" + b"\xff" * 64)  # magic, garbage
+    short = pydicom.dcmread(paths[2])
+    short.PixelData = short.PixelData[:100]  # well-formed element, too few bytes
+    short.save_as(paths[2])
+    with pytest.raises(CTLoadError, match="4 corrupt or truncated DICOM files") as err:
+        load_ct(tmp_path)
+    assert set(err.value.files) == {str(paths[i]) for i in (1, 2, 4, 6)}
+    for i in (1, 2, 4, 6):
+        assert paths[i].name in str(err.value)
+
+
+def test_empty_folder_refused(tmp_path: Path) -> None:
+    (tmp_path / "README").write_text("hello")
+    with pytest.raises(CTLoadError, match="no DICOM files found"):
+        load_ct(tmp_path)
+
+
+def test_single_slice_refused(tmp_path: Path) -> None:
+    _series(tmp_path, SeriesGeometry(shape=(16, 12, 1)))
+    with pytest.raises(CTLoadError, match="only a single slice"):
+        load_ct(tmp_path)
+
+
+def test_single_dicom_file_path_refused(tmp_path: Path) -> None:
+    _, paths = _series(tmp_path)
+    with pytest.raises(CTLoadError, match="single slice.*load its folder"):
+        load_ct(paths[0])
+
+
+def test_duplicate_positions_refused_naming_both(tmp_path: Path) -> None:
+    pos = GEOM.positions()
+    pos[6] = pos[5]
+    _, paths = _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match="duplicate slice position") as err:
+        load_ct(tmp_path)
+    assert set(err.value.files) == {str(paths[5]), str(paths[6])}
+
+
+def test_enhanced_ct_refused(tmp_path: Path) -> None:
+    def enhanced(k: int, ds: pydicom.Dataset) -> None:
+        ds.SOPClassUID = pydicom.uid.EnhancedCTImageStorage
+
+    _series(tmp_path, tweak=enhanced)
+    with pytest.raises(CTLoadError, match="unsupported SOP class Enhanced CT Image Storage"):
+        load_ct(tmp_path)
+
+
+# --- zip ------------------------------------------------------------------------------------
+
+
+def test_zip_loads_like_the_folder(tmp_path: Path) -> None:
+    stored, _ = _series(tmp_path / "s")
+    zpath = _zip_folder(tmp_path / "s", tmp_path / "ct.zip")
+    folder, zipped = load_ct(tmp_path / "s"), load_ct(zpath)
+    np.testing.assert_array_equal(zipped.hu, folder.hu)
+    np.testing.assert_array_equal(zipped.ct_T_ijk, folder.ct_T_ijk)
+    assert zipped.info.source_format == "dicom-zip"
+    assert zipped.info.source_path == str(zpath)
+
+
+@pytest.mark.parametrize(
+    ("name", "problem"),
+    [
+        ("../evil.dcm", "escapes the extraction folder"),
+        ("a/../../evil.dcm", "escapes the extraction folder"),
+        ("..\\evil.dcm", "escapes the extraction folder"),
+        ("/etc/evil.dcm", "absolute path"),
+        ("C:/evil.dcm", "absolute path"),
+    ],
+)
+def test_zip_escaping_member_refused(tmp_path: Path, name: str, problem: str) -> None:
+    zpath = tmp_path / "bad.zip"
+    with zipfile.ZipFile(zpath, "w") as z:
+        z.writestr("ok.txt", "fine")
+        z.writestr(zipfile.ZipInfo(name), "gotcha")
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(CTLoadError, match=problem):
+        extract_zip_safely(zpath, out)
+    assert not (tmp_path / "evil.dcm").exists()
+    assert list(out.iterdir()) == []  # refused before anything was written
+    with pytest.raises(CTLoadError, match=problem):
+        load_ct(zpath)
+
+
+def test_zip_inner_dotdot_that_stays_inside_is_fine(tmp_path: Path) -> None:
+    zpath = tmp_path / "ok.zip"
+    with zipfile.ZipFile(zpath, "w") as z:
+        z.writestr("a/../b/c.txt", "x")
+    out = tmp_path / "out"
+    out.mkdir()
+    extract_zip_safely(zpath, out)
+    assert (out / "b" / "c.txt").read_text() == "x"
+
+
+def test_zip_symlink_member_refused(tmp_path: Path) -> None:
+    info = zipfile.ZipInfo("link")
+    info.external_attr = (stat.S_IFLNK | 0o777) << 16
+    zpath = tmp_path / "link.zip"
+    with zipfile.ZipFile(zpath, "w") as z:
+        z.writestr(info, "/etc/passwd")
+    with pytest.raises(CTLoadError, match="is a symbolic link"):
+        load_ct(zpath)
+
+
+def test_zip_too_many_files_refused(tmp_path: Path) -> None:
+    zpath = tmp_path / "many.zip"
+    with zipfile.ZipFile(zpath, "w") as z:
+        for i in range(6):
+            z.writestr(f"f{i}", "x")
+    with pytest.raises(CTLoadError, match="6 members, more than the limit of 5"):
+        extract_zip_safely(zpath, tmp_path, max_files=5)
+
+
+def test_zip_size_limit_refused(tmp_path: Path) -> None:
+    zpath = tmp_path / "big.zip"
+    with zipfile.ZipFile(zpath, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("zeros.bin", b"\0" * 10_000)
+    with pytest.raises(CTLoadError, match="declares 10000 uncompressed bytes"):
+        extract_zip_safely(zpath, tmp_path, max_total_bytes=5_000)
+    extract_zip_safely(zpath, tmp_path, max_total_bytes=10_000)
+
+
+def _patched_zip(payload: bytes, offset: int, fmt: str, value: int) -> bytes:
+    """A one-member deflated zip with a field of its central directory entry overwritten."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("m.bin", payload)
+    data = bytearray(buf.getvalue())
+    cd = data.find(b"PK\x01\x02")
+    struct.pack_into(fmt, data, cd + offset, value)
+    return bytes(data)
+
+
+def test_zip_lying_size_header_refused(tmp_path: Path) -> None:
+    zpath = tmp_path / "liar.zip"
+    zpath.write_bytes(_patched_zip(b"\0" * 50_000, 24, "<I", 10))  # declares 10 bytes
+    with pytest.raises(CTLoadError, match="corrupt zip|more than the limit"):
+        extract_zip_safely(zpath, tmp_path, max_total_bytes=1_000)
+
+
+def test_zip_encrypted_member_refused(tmp_path: Path) -> None:
+    zpath = tmp_path / "enc.zip"
+    zpath.write_bytes(_patched_zip(b"secret", 8, "<H", 0x1))  # general purpose flag bit 0
+    with pytest.raises(CTLoadError, match="is encrypted"):
+        load_ct(zpath)
+
+
+def test_zip_bytes_counted_while_streaming(tmp_path: Path, monkeypatch) -> None:
+    zpath = tmp_path / "small.zip"
+    with zipfile.ZipFile(zpath, "w") as z:
+        z.writestr("a.bin", b"\0" * 100)
+    # a reader that yields far more than the header declares (zipfile itself would catch this
+    # by CRC; the counter must not depend on that)
+    monkeypatch.setattr(zipfile.ZipFile, "open", lambda *a, **k: io.BytesIO(b"\0" * 50_000))
+    with pytest.raises(CTLoadError, match="expands to more than the limit of 1000 bytes"):
+        extract_zip_safely(zpath, tmp_path, max_total_bytes=1_000)
+
+
+def test_zip_temporary_folder_removed(tmp_path: Path, monkeypatch) -> None:
+    _series(tmp_path / "s")
+    good = _zip_folder(tmp_path / "s", tmp_path / "ct.zip")
+    bad = tmp_path / "bad.zip"
+    with zipfile.ZipFile(bad, "w") as z:
+        z.writestr("IM1.dcm", "not dicom")
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    load_ct(str(good))
+    with pytest.raises(CTLoadError, match="no DICOM files found"):
+        load_ct(bad)
+    assert list(scratch.iterdir()) == []
+
+
+def test_not_a_zip_refused(tmp_path: Path) -> None:
+    zpath = tmp_path / "fake.zip"
+    zpath.write_text("this is not a zip archive")
+    with pytest.raises(CTLoadError, match="not a zip file or a corrupt zip"):
+        load_ct(zpath)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.sampled_from(["..", ".", "a", "b", "", "\\", "/"]), max_size=8))
+def test_zip_member_names_never_escape(tmp_path_factory, parts: list[str]) -> None:
+    from app.pipeline._safe_zip import _member_target
+
+    dest = Path(os.path.realpath(tmp_path_factory.getbasetemp()))
+    name = "/".join(parts) + "x"
+    try:
+        target = _member_target(Path("z.zip"), dest, name)
+    except CTLoadError:
+        return
+    assert target == dest or dest in target.parents
+
+
+# --- image files ----------------------------------------------------------------------------
+
+
+def _rotation(ax: float, ay: float, az: float) -> np.ndarray:
+    return sitk.Euler3DTransform(
+        (0, 0, 0), np.radians(ax), np.radians(ay), np.radians(az)
+    ).GetMatrix()
+
+
+@pytest.mark.parametrize(
+    ("suffix", "fmt"),
+    [
+        (".nii.gz", "nifti"),
+        (".nii", "nifti"),
+        (".mha", "mha"),
+        (".mhd", "mha"),
+        (".nrrd", "nrrd"),
+        (".nhdr", "nrrd"),
+    ],
+)
+@pytest.mark.parametrize("dtype", [np.int16, np.float32])
+def test_image_file_round_trip(tmp_path: Path, suffix: str, fmt: str, dtype) -> None:
+    rng = np.random.default_rng(7)
+    hu = rng.integers(-1024, 2000, size=(10, 9, 7)).astype(dtype)
+    if dtype is np.float32:
+        hu = hu + np.float32(0.25)
+    image = sitk.GetImageFromArray(hu.transpose(2, 1, 0))  # ITK wants [k, j, i]
+    image.SetSpacing((0.75, 0.5, 2.0))
+    image.SetOrigin((-120.25, 30.5, -8.0))
+    image.SetDirection(_rotation(10.0, -20.0, 35.0))
+    sitk.WriteImage(image, str(tmp_path / f"ct{suffix}"))
+    vol = load_ct(tmp_path / f"ct{suffix}")
+    assert vol.hu.dtype == dtype and vol.info.source_format == fmt
+    np.testing.assert_array_equal(vol.hu, hu)
+    expected = np.eye(4)
+    expected[:3, :3] = np.array(image.GetDirection()).reshape(3, 3) @ np.diag([0.75, 0.5, 2.0])
+    expected[:3, 3] = image.GetOrigin()
+    np.testing.assert_allclose(vol.ct_T_ijk, expected, atol=1e-6)
+
+
+def test_image_integer_types_fitting_int16_become_int16(tmp_path: Path) -> None:
+    image = sitk.GetImageFromArray(np.arange(2 * 3 * 4, dtype=np.uint16).reshape(2, 3, 4))
+    sitk.WriteImage(image, str(tmp_path / "u.mha"))
+    assert load_ct(tmp_path / "u.mha").hu.dtype == np.int16
+    big = sitk.GetImageFromArray(np.full((2, 3, 4), 40000, dtype=np.int32))
+    sitk.WriteImage(big, str(tmp_path / "big.mha"))
+    assert load_ct(tmp_path / "big.mha").hu.dtype == np.float32
+
+
+def test_image_2d_and_4d_refused(tmp_path: Path) -> None:
+    sitk.WriteImage(sitk.Image(8, 8, sitk.sitkInt16), str(tmp_path / "flat.nrrd"))
+    with pytest.raises(CTLoadError, match="image is 2-D"):
+        load_ct(tmp_path / "flat.nrrd")
+    sitk.WriteImage(sitk.Image([4, 4, 4, 3], sitk.sitkInt16), str(tmp_path / "time.nii.gz"))
+    with pytest.raises(CTLoadError, match="image is 4-D"):
+        load_ct(tmp_path / "time.nii.gz")
+
+
+def test_missing_path_unknown_extension_and_unreadable_file(tmp_path: Path) -> None:
+    with pytest.raises(CTLoadError, match="no such file or folder"):
+        load_ct(tmp_path / "nope")
+    (tmp_path / "ct.png").write_bytes(b"x")
+    with pytest.raises(CTLoadError, match="unsupported file type '.png'"):
+        load_ct(tmp_path / "ct.png")
+    (tmp_path / "bad.nrrd").write_text("garbage")
+    with pytest.raises(CTLoadError, match="cannot read nrrd image"):
+        load_ct(tmp_path / "bad.nrrd")
+
+
+# --- the real CT ----------------------------------------------------------------------------
+
+
+def test_real_ct_dicom_and_nrrd_agree(shared_data: Path, tmp_path: Path) -> None:
+    root = shared_data / "cip-ct64"
+    dicom = load_ct(root / "ct-64Dicom")
+    nrrd = load_ct(root / "ct-64.nrrd")
+    assert dicom.shape == nrrd.shape == (64, 64, 79)
+    assert dicom.hu.dtype == nrrd.hu.dtype == np.int16
+    np.testing.assert_array_equal(dicom.hu, nrrd.hu)  # identical, slope 1 intercept 0
+    # the DICOM positions are rounded to 0.001 mm, the NRRD keeps full precision
+    np.testing.assert_allclose(dicom.ct_T_ijk, nrrd.ct_T_ijk, atol=1e-3)
+    assert dicom.info.manufacturer == "GE Medical Systems" and dicom.info.n_files == 79
+    assert (int(dicom.hu.min()), int(dicom.hu.max())) == (-1007, 1095)
+    # the zip of the same folder loads identically
+    shutil.make_archive(str(tmp_path / "ct64"), "zip", root, "ct-64Dicom")
+    zipped = load_ct(tmp_path / "ct64.zip")
+    np.testing.assert_array_equal(zipped.hu, dicom.hu)
