@@ -1,0 +1,138 @@
+"""``spreg``: the SpReg workstation's command line.
+
+Subcommands available now: ``demo`` (the web page on the embedded phantom), ``phantom``
+(write a synthetic chest CT with its ground truth) and ``info`` (load a CT and describe it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from app import __version__
+
+log = logging.getLogger("spreg")
+
+
+def _phantom_config(args: argparse.Namespace):
+    from app.pipeline.phantom import SIZES, PhantomConfig
+
+    spacing = tuple(args.spacing) if args.spacing else SIZES[args.size]
+    return PhantomConfig(seed=args.seed, spacing_mm=spacing, low_dose=args.low_dose,
+                         patient_position=args.patient_position)
+
+
+def _add_phantom_options(p: argparse.ArgumentParser) -> None:
+    from app.pipeline.phantom import SIZES
+
+    p.add_argument("--seed", type=int, default=0, help="phantom seed (default 0: the demo's)")
+    p.add_argument("--size", choices=sorted(SIZES), default="full",
+                   help="voxel-size preset: full = 0.8 x 0.8 x 1.0 mm, small = 1.6 x 1.6 x 2.0 mm")
+    p.add_argument("--spacing", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="voxel size in mm (overrides --size)")
+    p.add_argument("--low-dose", action="store_true", help="triple the image noise (~60 HU)")
+    p.add_argument("--patient-position", choices=("HFS", "FFS"), default="HFS",
+                   help="head-first or feet-first supine (slice order and axes written)")
+
+
+def cmd_phantom(args: argparse.Namespace) -> int:
+    from PIL import Image
+
+    from app.pipeline.phantom import build_phantom, write_phantom
+    from app.pipeline.preview import coronal_preview
+
+    config = _phantom_config(args)
+    log.info("building phantom seed %d at %s mm", config.seed, config.spacing_mm)
+    phantom = build_phantom(config)
+    out = write_phantom(phantom, args.out, overwrite=args.overwrite)
+    tree = phantom.tree
+    print(f"wrote {out}/dicom ({phantom.ct.shape[2]} slices of {phantom.ct.shape[0]} x "
+          f"{phantom.ct.shape[1]}) and {out}/truth (tree: {len(tree)} branches, generations "
+          f"0-{tree.max_generation})")
+    if args.preview:
+        Image.fromarray(coronal_preview(phantom.ct, tree)).save(args.preview)
+        print(f"wrote {args.preview}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from app.pipeline.volume import load_ct
+
+    ct = load_ct(args.ct_path, series_uid=args.series_uid)
+    i = ct.info
+    lo, hi = ct.bounds_ct()
+    print(f"source      {i.source_path} ({i.source_format}, {i.n_files} files)")
+    print(f"modality    {i.modality}   series {i.series_instance_uid or '-'}")
+    print(f"description {i.series_description or '-'}")
+    print(f"shape       {ct.shape} [i, j, k]   dtype {ct.hu.dtype}")
+    print(f"spacing     {np.round(ct.spacing_mm, 4).tolist()} mm")
+    print(f"extent LPS  {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()} mm")
+    print(f"HU range    {int(ct.hu.min())} .. {int(ct.hu.max())}")
+    for note in i.notes:
+        print(f"note        {note}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from app.ui.preview_app import run_preview
+
+    run_preview(_phantom_config(args), host=args.host, port=args.port)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="spreg",
+        description="SpReg workstation: autonomous CT-to-patient registration for robotic "
+                    "bronchoscopy. Run 'spreg COMMAND --help' for a command's options.",
+    )
+    parser.add_argument("--version", action="version", version=f"spreg {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("demo", help="start the web workstation on the embedded simulated patient",
+                       description="Start the web page on the synthetic phantom (built and cached "
+                                   "on first use) and serve it until Ctrl-C.")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    _add_phantom_options(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("phantom", help="write a synthetic chest CT and its ground truth",
+                       description="Write OUT/dicom/ (a CT series) and OUT/truth/ (tree.json, "
+                                   "phantom.json). Deterministic for a given seed and size.")
+    _add_phantom_options(p)
+    p.add_argument("--out", required=True, type=Path, help="output folder (must not exist)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--preview", type=Path, help="also write a coronal PNG with the tree drawn")
+    p.set_defaults(func=cmd_phantom)
+
+    p = sub.add_parser("info", help="load a CT and describe it",
+                       description="Load a DICOM folder or .zip, NIfTI, NRRD or MHA, exactly as "
+                                   "the workstation does, and print its geometry and metadata.")
+    p.add_argument("ct_path", type=Path, help="DICOM folder, .zip, .nii(.gz), .nrrd or .mha")
+    p.add_argument("--series-uid", help="SeriesInstanceUID to load when the folder has several")
+    p.set_defaults(func=cmd_info)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ValueError, FileExistsError, OSError) as e:
+        print(f"spreg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
