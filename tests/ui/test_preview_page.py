@@ -25,13 +25,12 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    import os
-
-    os.environ["SPREG_CACHE"] = str(tmp_path_factory.mktemp("cache"))
     from app.ui.preview_app import build_phantom_preview
 
-    a = build_phantom_preview(PhantomConfig(seed=0, spacing_mm=(2.0, 2.0, 2.5)),
-                              port=_free_port())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SPREG_CACHE", str(tmp_path_factory.mktemp("cache")))
+        a = build_phantom_preview(PhantomConfig(seed=0, spacing_mm=(2.0, 2.0, 2.5)),
+                                  port=_free_port())
     yield a
     a.stop()
 
