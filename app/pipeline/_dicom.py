@@ -2,11 +2,8 @@
 
 Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the file):
 
-* The folder is searched recursively; headers are read with ``stop_before_pixels``. Files that
-  are not DICOM (no ``DICM`` magic and not a preamble-less DICOM data set) and DICOMDIR files
-  are ignored. Files with the magic that fail to parse, lack their file meta or series UID, or
-  whose pixel data is missing, truncated or shorter than Rows x Columns x BitsAllocated demand
-  are corrupt: every such file is listed in one refusal.
+* The folder is scanned by :func:`app.pipeline._dicom_scan.scan_headers` (recursive; non-DICOM
+  and DICOMDIR files are ignored, corrupt or truncated files are all listed in one refusal).
 * Files are grouped by SeriesInstanceUID. By default the CT series (Modality ``CT``) with the
   most slices is taken and a note in :attr:`SeriesInfo.notes` says which one among how many.
   ``series_uid`` picks one explicitly. Only CT Image Storage (single-frame) is supported.
@@ -21,7 +18,8 @@ Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the fi
 * Pixel data is decoded by pydicom (which handles signed/unsigned PixelRepresentation); an
   undecodable compressed transfer syntax is refused with its name, UID and what to install.
   Per-slice RescaleSlope/RescaleIntercept (default 1/0) give HU, stored as int16 when every
-  rescale is integral and the values fit, float32 otherwise.
+  rescale is integral and the values fit, float32 otherwise. A numeric attribute that is not
+  one finite number (RescaleSlope/Intercept, NumberOfFrames, Rows...) is refused as malformed.
 
 The HU array is indexed ``[i, j, k]`` = (column, row, slice) and is a Fortran-ordered view of
 the decoded ``(slice, row, column)`` stack (no copy).
@@ -30,19 +28,24 @@ the decoded ``(slice, row, column)`` stack (no copy).
 from __future__ import annotations
 
 import logging
+import math
 import os
-import struct
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pydicom
 from numpy.typing import NDArray
-from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.multival import MultiValue
-from pydicom.uid import UID, ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
+from pydicom.uid import UID
 
+from app.pipeline._dicom_scan import (
+    CT_IMAGE_STORAGE,
+    DicomHeader,
+    exc_text,
+    refuse_corrupt,
+    scan_headers,
+    transfer_syntax,
+)
 from app.pipeline.volume import CTLoadError, CTVolume, SeriesInfo
 
 __all__ = ["load_dicom_series"]
@@ -54,9 +57,6 @@ SPACING_TOL_MM = 1e-4  # PixelSpacing
 DUPLICATE_TOL_MM = 1e-3  # slice positions closer than this are the same slice
 MAX_TILT_DEG = 0.5
 GAP_FACTOR = 1.5
-CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
-_DICOMDIR = "1.2.840.10008.1.3.10"
-_PIXEL_TAGS = {(0x7FE0, 0x0010), (0x7FE0, 0x0008), (0x7FE0, 0x0009)}
 _INFO_TEXT = {  # SeriesInfo field -> DICOM keyword (multi-values joined with a backslash)
     "modality": "Modality",
     "study_instance_uid": "StudyInstanceUID",
@@ -68,137 +68,6 @@ _INFO_TEXT = {  # SeriesInfo field -> DICOM keyword (multi-values joined with a 
     "manufacturer": "Manufacturer",
     "convolution_kernel": "ConvolutionKernel",
 }
-_LONG_VRS = {b"OB", b"OW", b"OF", b"OD", b"OL", b"OV", b"UN"}
-
-
-@dataclass(frozen=True)
-class _Header:
-    path: Path
-    ds: Dataset  # header only (stop_before_pixels)
-    has_magic: bool
-
-
-class _Corrupt(Exception):
-    """A file with the DICOM magic that cannot be used; the message says why."""
-
-
-def _has_magic(path: Path) -> bool:
-    with open(path, "rb") as f:
-        f.seek(128)
-        return f.read(4) == b"DICM"
-
-
-def _transfer_syntax(ds: Dataset, fill: bool = False) -> UID | None:
-    """The file meta TransferSyntaxUID; with ``fill``, set it from how a preamble-less
-    data set (no file meta) was actually read."""
-    meta = getattr(ds, "file_meta", None)
-    ts = meta.get("TransferSyntaxUID") if meta else None
-    if ts or not fill:
-        return UID(str(ts)) if ts else None
-    implicit, little = ds.original_encoding
-    ds.file_meta = meta or FileMetaDataset()
-    explicit_uid = ExplicitVRLittleEndian if little else ExplicitVRBigEndian
-    ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian if implicit else explicit_uid
-    return ds.file_meta.TransferSyntaxUID
-
-
-def _pixel_problem(fp, size: int, ds: Dataset, ts: UID) -> str | None:
-    """Check the pixel data element that ``fp`` is positioned at (after stop_before_pixels):
-    present, not cut off, and as long as Rows x Columns x ... x BitsAllocated demand."""
-    if "Rows" not in ds or ts.is_deflated:
-        return None
-    start, head = fp.tell(), fp.read(12)
-    end = "<" if ts.is_little_endian else ">"
-    if len(head) < 8 or struct.unpack(end + "HH", head[:4]) not in _PIXEL_TAGS:
-        return "no pixel data (the file ends after the header)"
-    if ts.is_implicit_VR or head[4:6] not in _LONG_VRS:
-        fmt, at, value_start = ("I", 4, start + 8) if ts.is_implicit_VR else ("H", 6, start + 8)
-    elif len(head) < 12:
-        return "pixel data element truncated"
-    else:
-        fmt, at, value_start = "I", 8, start + 12
-    (length,) = struct.unpack_from(end + fmt, head, at)
-    if length == 0xFFFFFFFF:  # encapsulated (compressed): checked when decoding
-        return None
-    if size - value_start < length:
-        return f"pixel data truncated ({size - value_start} of {length} bytes present)"
-    try:
-        n = int(ds.Rows) * int(ds.Columns) * int(ds.get("SamplesPerPixel", 1) or 1)
-        n *= int(ds.get("NumberOfFrames", 1) or 1)
-        bits = int(ds.BitsAllocated)
-    except (AttributeError, TypeError, ValueError):
-        return None
-    expected = (n + 7) // 8 if bits == 1 else n * (bits // 8)
-    if not ts.is_compressed and length < expected:
-        return f"pixel data too short ({length} bytes, Rows x Columns need {expected})"
-    return None
-
-
-def _probe(path: Path) -> _Header | None:
-    """Read one header; None for files to ignore, :class:`_Corrupt` for broken DICOM."""
-    magic = _has_magic(path)
-    if not magic:
-        with open(path, "rb") as f:  # preamble-less DICOM starts with a group 0002/0008 tag
-            if f.read(2) not in (b"\x02\x00", b"\x08\x00"):
-                return None
-    size = path.stat().st_size
-    with open(path, "rb") as fp:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                ds = pydicom.dcmread(fp, stop_before_pixels=True, force=not magic)
-        except Exception as exc:  # pydicom raises many types on malformed input
-            if magic:
-                raise _Corrupt(f"cannot be parsed ({_exc_text(exc)})") from exc
-            return None
-        if not magic:
-            if "SeriesInstanceUID" not in ds or "SOPClassUID" not in ds:
-                return None
-        ts = _transfer_syntax(ds, fill=not magic)
-        meta_class = ds.file_meta.get("MediaStorageSOPClassUID") if ds.file_meta else None
-        if meta_class == _DICOMDIR or path.name.upper() == "DICOMDIR":
-            return None
-        if ts is None:
-            raise _Corrupt("file meta has no TransferSyntaxUID (truncated header?)")
-        if "SeriesInstanceUID" not in ds:
-            raise _Corrupt("no SeriesInstanceUID (truncated data set?)")
-        problem = _pixel_problem(fp, size, ds, ts)
-    if problem:
-        raise _Corrupt(problem)
-    return _Header(path, ds, magic)
-
-
-def _scan(folder: Path) -> tuple[list[_Header], int]:
-    """All usable headers under ``folder`` and the number of ignored files."""
-    files = []
-    for root, dirs, names in os.walk(folder):
-        dirs.sort()
-        files.extend(Path(root) / n for n in sorted(names))
-    headers, corrupt, ignored = [], [], 0
-    for path in files:
-        if not path.is_file():
-            ignored += 1
-            continue
-        try:
-            h = _probe(path)
-        except (_Corrupt, OSError) as exc:
-            corrupt.append((path, str(exc)))
-            continue
-        ignored += h is None
-        headers += [h] if h is not None else []
-    _refuse_corrupt(folder, corrupt)
-    return headers, ignored
-
-
-def _refuse_corrupt(folder: Path, corrupt: list[tuple[Path, str]]) -> None:
-    """Refuse listing every corrupt file, if any (the reason of the first is shown)."""
-    if corrupt:
-        first, why = corrupt[0]
-        raise CTLoadError(
-            folder,
-            f"{len(corrupt)} corrupt or truncated DICOM files (e.g. {first.name}: {why})",
-            files=tuple(str(p) for p, _ in corrupt),
-        )
 
 
 def _text(value: object) -> str:
@@ -209,7 +78,19 @@ def _text(value: object) -> str:
     return str(value)
 
 
-def _describe(uid: str, members: list[_Header]) -> str:
+def _number(path: Path, value: object, keyword: str, default: float, kind: type = float) -> float:
+    """``kind(value or default)``; a CTLoadError naming the file when the attribute is not one
+    finite number (multi-valued, text, NaN...), not the bare TypeError/ValueError."""
+    try:
+        number = kind(value or default)
+        if math.isfinite(number):
+            return number
+    except (TypeError, ValueError, OverflowError):
+        pass
+    raise CTLoadError(path, f"malformed {keyword} {value!r}")
+
+
+def _describe(uid: str, members: list[DicomHeader]) -> str:
     ds = members[0].ds
     return (
         f"{uid} ({_text(ds.get('Modality'))}, '{_text(ds.get('SeriesDescription'))}', "
@@ -218,10 +99,10 @@ def _describe(uid: str, members: list[_Header]) -> str:
 
 
 def _choose_series(
-    folder: Path, headers: list[_Header], series_uid: str | None
-) -> tuple[str, list[_Header], list[str]]:
+    folder: Path, headers: list[DicomHeader], series_uid: str | None
+) -> tuple[str, list[DicomHeader], list[str]]:
     """Pick the series to load; returns (uid, its image headers, notes)."""
-    groups: dict[str, list[_Header]] = {}
+    groups: dict[str, list[DicomHeader]] = {}
     for h in headers:
         if "Rows" in h.ds:  # image instances only
             groups.setdefault(str(h.ds.SeriesInstanceUID), []).append(h)
@@ -266,7 +147,7 @@ def _choose_series(
         )
     for h in members:
         cls = str(h.ds.get("SOPClassUID", CT_IMAGE_STORAGE))
-        frames = int(h.ds.get("NumberOfFrames", 1) or 1)
+        frames = _number(h.path, h.ds.get("NumberOfFrames"), "NumberOfFrames", 1, int)
         if cls != CT_IMAGE_STORAGE or frames != 1:
             name = UID(cls).name
             raise CTLoadError(
@@ -277,7 +158,7 @@ def _choose_series(
     return uid, members, notes
 
 
-def _vector(h: _Header, keyword: str, n: int) -> NDArray[np.float64]:
+def _vector(h: DicomHeader, keyword: str, n: int) -> NDArray[np.float64]:
     try:
         v = np.array([float(x) for x in h.ds[keyword].value], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as exc:
@@ -287,11 +168,12 @@ def _vector(h: _Header, keyword: str, n: int) -> NDArray[np.float64]:
     return v
 
 
-def _shared(h: _Header) -> dict[str, tuple[NDArray[np.float64], float]]:
+def _shared(h: DicomHeader) -> dict[str, tuple[NDArray[np.float64], float]]:
     """What every slice must share: {name in refusals: (value, tolerance)}."""
-    if int(h.ds.get("SamplesPerPixel", 1) or 1) != 1:
+    if _number(h.path, h.ds.get("SamplesPerPixel"), "SamplesPerPixel", 1, int) != 1:
         raise CTLoadError(h.path, "not a greyscale image (SamplesPerPixel != 1)")
-    size = np.array([h.ds.get("Rows", 0), h.ds.get("Columns", 0)], dtype=np.float64)
+    dims = [_number(h.path, h.ds.get(kw), kw, 0, int) for kw in ("Rows", "Columns")]
+    size = np.array(dims, dtype=np.float64)
     return {
         "orientation (ImageOrientationPatient)": (
             _vector(h, "ImageOrientationPatient", 6),
@@ -302,7 +184,7 @@ def _shared(h: _Header) -> dict[str, tuple[NDArray[np.float64], float]]:
     }
 
 
-def _geometry(members: list[_Header]) -> tuple[list[_Header], NDArray[np.float64]]:
+def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np.float64]]:
     """Validate the slices' geometry; return them sorted along the normal, and ct_T_ijk."""
     ref = members[0]
     shared = _shared(ref)
@@ -345,7 +227,7 @@ def _geometry(members: list[_Header]) -> tuple[list[_Header], NDArray[np.float64
     return order, t
 
 
-def _check_tilt(order: list[_Header], pos: NDArray[np.float64], normal: NDArray) -> None:
+def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDArray) -> None:
     d = np.diff(pos, axis=0)
     cosines = np.clip(np.abs(d @ normal) / np.linalg.norm(d, axis=1), 0.0, 1.0)
     angles = np.degrees(np.arccos(cosines))
@@ -366,7 +248,7 @@ def _check_tilt(order: list[_Header], pos: NDArray[np.float64], normal: NDArray)
             raise CTLoadError(h.path, f"gantry tilt of {tilt:g} degrees (GantryDetectorTilt){msg}")
 
 
-def _check_spacing(order: list[_Header], steps: NDArray[np.float64]) -> None:
+def _check_spacing(order: list[DicomHeader], steps: NDArray[np.float64]) -> None:
     median = float(np.median(steps))
     gaps = np.flatnonzero(steps > GAP_FACTOR * median)
     if gaps.size:
@@ -397,7 +279,7 @@ def _decoder_hint(ts: UID) -> str:
     return "pip install python-gdcm"
 
 
-def _read_hu(folder: Path, order: list[_Header]) -> NDArray:
+def _read_hu(folder: Path, order: list[DicomHeader]) -> NDArray:
     """Decode and rescale the sorted slices; returns (I, J, K) HU, int16 or float32."""
     rows, cols = int(order[0].ds.Rows), int(order[0].ds.Columns)
     stack_i16 = np.empty((len(order), rows, cols), dtype=np.int16)
@@ -406,24 +288,25 @@ def _read_hu(folder: Path, order: list[_Header]) -> NDArray:
     for k, h in enumerate(order):
         try:
             ds = pydicom.dcmread(h.path, force=not h.has_magic)
-            _transfer_syntax(ds, fill=True)
+            transfer_syntax(ds, fill=True)
             px = ds.pixel_array
         except Exception as exc:  # decoders raise many types
-            ts = _transfer_syntax(h.ds)
+            ts = transfer_syntax(h.ds)
             if ts is not None and ts.is_transfer_syntax and ts.is_compressed:
                 raise CTLoadError(
                     h.path,
                     f"cannot decode pixel data in transfer syntax {ts.name} ({ts}): "
-                    f"{_exc_text(exc)}; install a decoder, e.g. `{_decoder_hint(ts)}`",
+                    f"{exc_text(exc)}; install a decoder, e.g. `{_decoder_hint(ts)}`",
                 ) from exc
-            corrupt.append((h.path, _exc_text(exc)))
+            corrupt.append((h.path, exc_text(exc)))
             continue
         if px.shape != (rows, cols):
             corrupt.append((h.path, f"pixel array shape {px.shape} != ({rows}, {cols})"))
             continue
-        slope = float(ds.get("RescaleSlope", 1) or 1)
-        intercept = float(ds.get("RescaleIntercept", 0) or 0)
-        if stack_f32 is None and slope.is_integer() and intercept.is_integer():
+        slope = _number(h.path, ds.get("RescaleSlope"), "RescaleSlope", 1)
+        intercept = _number(h.path, ds.get("RescaleIntercept"), "RescaleIntercept", 0)
+        integral = slope.is_integer() and intercept.is_integer()
+        if stack_f32 is None and integral and max(abs(slope), abs(intercept)) < 2**31:
             v = px.astype(np.int64) * int(slope) + int(intercept)
             if v.size == 0 or (v.min() >= -32768 and v.max() <= 32767):
                 stack_i16[k] = v
@@ -432,14 +315,9 @@ def _read_hu(folder: Path, order: list[_Header]) -> NDArray:
             log.debug("%s: rescale not integral or out of int16; using float32", h.path)
             stack_f32 = stack_i16.astype(np.float32)
         stack_f32[k] = px.astype(np.float64) * slope + intercept
-    _refuse_corrupt(folder, corrupt)
+    refuse_corrupt(folder, corrupt)
     stack = stack_i16 if stack_f32 is None else stack_f32
     return stack.transpose(2, 1, 0)
-
-
-def _exc_text(exc: BaseException) -> str:
-    """``Type: message`` on one line."""
-    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
 
 
 def _float_or_nan(value: object) -> float:
@@ -484,7 +362,7 @@ def load_dicom_series(
     root = Path(folder)
     if not root.is_dir():
         raise CTLoadError(root, "no such folder")
-    headers, ignored = _scan(root)
+    headers, ignored = scan_headers(root)
     if not headers:
         raise CTLoadError(root, "no DICOM files found (empty folder or only non-DICOM files)")
     uid, members, notes = _choose_series(root, headers, series_uid)

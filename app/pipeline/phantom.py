@@ -83,6 +83,9 @@ class PhantomConfig:
         Chance that a path grows one generation more (seed-controlled variety).
     patient_position : {"HFS", "FFS"}
         Head-first or feet-first supine: changes the slice order and in-plane axes written.
+    matrix : (3,) tuple of int or None
+        Fixed number of voxels (columns, rows, slices) centred on the anatomy, e.g.
+        (512, 512, 400) for a clinical-size benchmark; None fits the field of view to the body.
     """
 
     seed: int = 0
@@ -92,6 +95,7 @@ class PhantomConfig:
     low_dose: bool = False
     extra_branch_probability: float = 0.15
     patient_position: str = "HFS"
+    matrix: tuple[int, int, int] | None = None
 
     def __post_init__(self) -> None:
         if len(self.spacing_mm) != 3 or min(self.spacing_mm) <= 0 or max(self.spacing_mm) > 5:
@@ -101,6 +105,10 @@ class PhantomConfig:
             raise ValueError(f"max_generation must be 4..9, got {self.max_generation}")
         if self.patient_position not in ("HFS", "FFS"):
             raise ValueError(f"patient_position must be HFS or FFS, got {self.patient_position!r}")
+        if self.matrix is not None:
+            if len(self.matrix) != 3 or min(self.matrix) < 8 or max(self.matrix) > 2048:
+                raise ValueError(f"matrix must be three sizes in 8..2048, got {self.matrix}")
+            object.__setattr__(self, "matrix", tuple(int(n) for n in self.matrix))
 
     def key(self) -> str:
         """A short hash of the configuration and the generator version (cache key)."""
@@ -173,8 +181,13 @@ def build_phantom(config: PhantomConfig | None = None) -> Phantom:
         extra_branch_probability=config.extra_branch_probability,
     )
     spacing = np.asarray(config.spacing_mm)
-    shape = tuple(int(s) for s in np.ceil((body.fov_max - body.fov_min) / spacing).astype(int) + 1)
-    grid = VoxelGrid(np.round(body.fov_min, 3), spacing, shape)  # type: ignore[arg-type]
+    if config.matrix is None:
+        shape = tuple(int(n) for n in np.ceil((body.fov_max - body.fov_min) / spacing) + 1)
+        origin = body.fov_min
+    else:
+        shape = config.matrix
+        origin = (body.fov_min + body.fov_max) / 2 - (np.array(shape) - 1) / 2 * spacing
+    grid = VoxelGrid(np.round(origin, 3), spacing, shape)  # type: ignore[arg-type]
     drawn_noise = 20.0 * rng.uniform(0.8, 1.2)  # always drawn: keeps later draws seed-stable
     noise = config.noise_hu if config.noise_hu is not None else drawn_noise
     if config.low_dose:

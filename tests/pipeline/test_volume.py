@@ -246,6 +246,60 @@ def test_corrupt_and_truncated_files_all_listed(tmp_path: Path) -> None:
         assert paths[i].name in str(err.value)
 
 
+def test_unknown_transfer_syntax_listed_as_corrupt(tmp_path: Path) -> None:
+    _, paths = _series(tmp_path)
+    ds = pydicom.dcmread(paths[3])
+    ds.file_meta.TransferSyntaxUID = "1.2.3.4"  # its UID properties raise a bare ValueError
+    ds.save_as(paths[3], enforce_file_format=False)
+    with pytest.raises(CTLoadError, match="1 corrupt.*1.2.3.4 is not a known transfer") as err:
+        load_ct(tmp_path)
+    assert err.value.files == (str(paths[3]),)
+
+
+def test_ct_file_cut_before_rows_refused_not_dropped(tmp_path: Path) -> None:
+    _, paths = _series(tmp_path)  # paths are in geometric order: cut the last slice
+    data = paths[-1].read_bytes()
+    paths[-1].write_bytes(data[: data.index(b"\x28\x00\x10\x00US")])  # ends before Rows
+    with pytest.raises(CTLoadError, match="CT image without Rows") as err:
+        load_ct(tmp_path)  # was: silently loaded 7 of 8 slices
+    assert err.value.files == (str(paths[-1]),)
+
+
+def _set_raw(path: Path, keyword: str, value: bytes) -> None:
+    """Store ``value`` as the raw bytes of ``keyword``, bypassing pydicom's validation."""
+    ds = pydicom.dcmread(path)
+    tag = pydicom.tag.Tag(keyword)
+    vr = pydicom.datadict.dictionary_VR(tag)
+    ds[tag] = pydicom.dataelem.RawDataElement(tag, vr, len(value), value, 0, False, True)
+    ds.save_as(path)
+
+
+@pytest.mark.filterwarnings("ignore:Invalid value for VR")
+@pytest.mark.parametrize(
+    ("keyword", "value"),
+    [
+        ("RescaleSlope", b"abc "),
+        ("RescaleSlope", b"1\\2 "),
+        ("RescaleIntercept", b"nan "),
+        ("NumberOfFrames", b"x "),
+    ],
+)
+def test_malformed_numeric_attribute_is_ctloaderror(tmp_path: Path, keyword, value) -> None:
+    _, paths = _series(tmp_path)
+    _set_raw(paths[2], keyword, value)
+    with pytest.raises(CTLoadError, match=f"malformed {keyword}") as err:  # not a bare
+        load_ct(tmp_path)  # ValueError / TypeError
+    assert err.value.path == str(paths[2])
+
+
+def test_huge_integral_rescale_gives_float32_not_overflow(tmp_path: Path) -> None:
+    stored = random_stored(GEOM.shape, seed=5)
+    write_series(tmp_path, stored, GEOM, rescale=(1e30, 0.0))  # was: OverflowError
+    vol = load_ct(tmp_path)
+    assert vol.hu.dtype == np.float32
+    np.testing.assert_allclose(vol.hu, stored.astype(np.float64) * 1e30, rtol=1e-6)
+
+
 def test_empty_folder_refused(tmp_path: Path) -> None:
     (tmp_path / "README").write_text("hello")
     with pytest.raises(CTLoadError, match="no DICOM files found"):

@@ -1,0 +1,182 @@
+"""Find the DICOM files under a folder and read their headers, refusing corrupt ones.
+
+Rules (used by :func:`app.pipeline._dicom.load_dicom_series`; a refusal is a
+:class:`~app.pipeline.volume.CTLoadError` listing every corrupt file):
+
+* The folder is searched recursively in sorted order; headers are read with
+  ``stop_before_pixels``. Files that are not DICOM (no ``DICM`` magic and not a preamble-less
+  DICOM data set) and DICOMDIR files are ignored and counted.
+* Files with the magic that fail to parse, lack their file meta, transfer syntax or series UID,
+  name something that is not a transfer syntax, are CT images without Rows (a data set cut
+  off before its image attributes), or whose pixel data is missing, truncated or shorter than
+  Rows x Columns x BitsAllocated demand are corrupt: every such file is listed in one refusal.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import pydicom
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.uid import UID, ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
+
+from app.pipeline.volume import CTLoadError
+
+__all__ = [
+    "CT_IMAGE_STORAGE",
+    "DicomHeader",
+    "exc_text",
+    "refuse_corrupt",
+    "scan_headers",
+    "transfer_syntax",
+]
+
+CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
+_DICOMDIR = "1.2.840.10008.1.3.10"
+_PIXEL_TAGS = {(0x7FE0, 0x0010), (0x7FE0, 0x0008), (0x7FE0, 0x0009)}
+_LONG_VRS = {b"OB", b"OW", b"OF", b"OD", b"OL", b"OV", b"UN"}
+
+
+@dataclass(frozen=True)
+class DicomHeader:
+    """One usable DICOM file: its path, header and whether it has the ``DICM`` magic."""
+
+    path: Path
+    ds: Dataset  # header only (stop_before_pixels)
+    has_magic: bool
+
+
+class _Corrupt(Exception):
+    """A file with the DICOM magic that cannot be used; the message says why."""
+
+
+def exc_text(exc: BaseException) -> str:
+    """``Type: message`` on one line."""
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
+
+def _has_magic(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(128)
+        return f.read(4) == b"DICM"
+
+
+def transfer_syntax(ds: Dataset, fill: bool = False) -> UID | None:
+    """The file meta TransferSyntaxUID; with ``fill``, set it from how a preamble-less
+    data set (no file meta) was actually read."""
+    meta = getattr(ds, "file_meta", None)
+    ts = meta.get("TransferSyntaxUID") if meta else None
+    if ts or not fill:
+        return UID(str(ts)) if ts else None
+    implicit, little = ds.original_encoding
+    ds.file_meta = meta or FileMetaDataset()
+    explicit_uid = ExplicitVRLittleEndian if little else ExplicitVRBigEndian
+    ds.file_meta.TransferSyntaxUID = ImplicitVRLittleEndian if implicit else explicit_uid
+    return ds.file_meta.TransferSyntaxUID
+
+
+def _pixel_problem(fp, size: int, ds: Dataset, ts: UID) -> str | None:
+    """Check the pixel data element that ``fp`` is positioned at (after stop_before_pixels):
+    present, not cut off, and as long as Rows x Columns x ... x BitsAllocated demand."""
+    if "Rows" not in ds or ts.is_deflated:
+        return None
+    start, head = fp.tell(), fp.read(12)
+    end = "<" if ts.is_little_endian else ">"
+    if len(head) < 8 or struct.unpack(end + "HH", head[:4]) not in _PIXEL_TAGS:
+        return "no pixel data (the file ends after the header)"
+    if ts.is_implicit_VR or head[4:6] not in _LONG_VRS:
+        fmt, at, value_start = ("I", 4, start + 8) if ts.is_implicit_VR else ("H", 6, start + 8)
+    elif len(head) < 12:
+        return "pixel data element truncated"
+    else:
+        fmt, at, value_start = "I", 8, start + 12
+    (length,) = struct.unpack_from(end + fmt, head, at)
+    if length == 0xFFFFFFFF:  # encapsulated (compressed): checked when decoding
+        return None
+    if size - value_start < length:
+        return f"pixel data truncated ({size - value_start} of {length} bytes present)"
+    try:
+        n = int(ds.Rows) * int(ds.Columns) * int(ds.get("SamplesPerPixel", 1) or 1)
+        n *= int(ds.get("NumberOfFrames", 1) or 1)
+        bits = int(ds.BitsAllocated)
+    except (AttributeError, TypeError, ValueError):
+        return None
+    expected = (n + 7) // 8 if bits == 1 else n * (bits // 8)
+    if not ts.is_compressed and length < expected:
+        return f"pixel data too short ({length} bytes, Rows x Columns need {expected})"
+    return None
+
+
+def _probe(path: Path) -> DicomHeader | None:
+    """Read one header; None for files to ignore, :class:`_Corrupt` for broken DICOM."""
+    magic = _has_magic(path)
+    if not magic:
+        with open(path, "rb") as f:  # preamble-less DICOM starts with a group 0002/0008 tag
+            if f.read(2) not in (b"\x02\x00", b"\x08\x00"):
+                return None
+    size = path.stat().st_size
+    with open(path, "rb") as fp:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ds = pydicom.dcmread(fp, stop_before_pixels=True, force=not magic)
+        except Exception as exc:  # pydicom raises many types on malformed input
+            if magic:
+                raise _Corrupt(f"cannot be parsed ({exc_text(exc)})") from exc
+            return None
+        if not magic:
+            if "SeriesInstanceUID" not in ds or "SOPClassUID" not in ds:
+                return None
+        ts = transfer_syntax(ds, fill=not magic)
+        meta_class = ds.file_meta.get("MediaStorageSOPClassUID") if ds.file_meta else None
+        if meta_class == _DICOMDIR or path.name.upper() == "DICOMDIR":
+            return None
+        if ts is None:
+            raise _Corrupt("file meta has no TransferSyntaxUID (truncated header?)")
+        if not ts.is_transfer_syntax:  # its is_* properties would raise a bare ValueError
+            raise _Corrupt(f"TransferSyntaxUID {ts} is not a known transfer syntax")
+        if "SeriesInstanceUID" not in ds:
+            raise _Corrupt("no SeriesInstanceUID (truncated data set?)")
+        if "Rows" not in ds and str(ds.get("SOPClassUID", "")) == CT_IMAGE_STORAGE:
+            raise _Corrupt("CT image without Rows (truncated data set?)")
+        problem = _pixel_problem(fp, size, ds, ts)
+    if problem:
+        raise _Corrupt(problem)
+    return DicomHeader(path, ds, magic)
+
+
+def refuse_corrupt(folder: Path, corrupt: list[tuple[Path, str]]) -> None:
+    """Refuse listing every corrupt file, if any (the reason of the first is shown)."""
+    if corrupt:
+        first, why = corrupt[0]
+        raise CTLoadError(
+            folder,
+            f"{len(corrupt)} corrupt or truncated DICOM files (e.g. {first.name}: {why})",
+            files=tuple(str(p) for p, _ in corrupt),
+        )
+
+
+def scan_headers(folder: Path) -> tuple[list[DicomHeader], int]:
+    """All usable headers under ``folder`` and the number of ignored files."""
+    files = []
+    for root, dirs, names in os.walk(folder):
+        dirs.sort()
+        files.extend(Path(root) / n for n in sorted(names))
+    headers, corrupt, ignored = [], [], 0
+    for path in files:
+        if not path.is_file():
+            ignored += 1
+            continue
+        try:
+            h = _probe(path)
+        except (_Corrupt, OSError) as exc:
+            corrupt.append((path, str(exc)))
+            continue
+        ignored += h is None
+        headers += [h] if h is not None else []
+    refuse_corrupt(folder, corrupt)
+    return headers, ignored
