@@ -9,8 +9,9 @@
 * a single DICOM file is refused: one slice is not a volume, load its folder instead.
 
 Image files keep integer pixel types as int16 when every value fits int16 and become float32
-otherwise; floating-point files are float32. The HU array is a Fortran-ordered ``[i, j, k]``
-view of ITK's ``[k, j, i]`` buffer (no copy).
+otherwise; floating-point files are float32. Having no modality tag, an image file with no
+voxel below -500 HU is refused as not a CT in Hounsfield units (a label map, a mask, an MR).
+The HU array is a Fortran-ordered ``[i, j, k]`` view of ITK's ``[k, j, i]`` buffer (no copy).
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ _IMAGE_FORMATS = {
     ".mhd": "mha",
 }
 _INT16 = np.iinfo(np.int16)
+#: Image files carry no modality: a chest CT in HU always has air (about -1000 HU) somewhere.
+AIR_CHECK_HU = -500.0
 
 
 def _suffix(path: Path) -> str:
@@ -136,6 +139,13 @@ def _load_image(path: Path, fmt: str) -> CTVolume:
     if min(size) < 2:
         raise CTLoadError(path, f"image size {size} is a single slice, not a CT volume")
     hu = _hu_dtype(sitk.GetArrayFromImage(image)).transpose(2, 1, 0)  # [k, j, i] -> [i, j, k]
+    lowest = float(hu.min())
+    if lowest > AIR_CHECK_HU:
+        raise CTLoadError(
+            path,
+            f"no voxel below {AIR_CHECK_HU:.0f} HU (lowest {lowest:g}): a chest CT in Hounsfield "
+            "units always contains air; this looks like a label map, a mask or another modality",
+        )
     direction = np.array(image.GetDirection(), dtype=np.float64).reshape(3, 3)
     spacing = np.array(image.GetSpacing(), dtype=np.float64)
     t = np.eye(4)

@@ -525,12 +525,22 @@ def test_image_file_round_trip(tmp_path: Path, suffix: str, fmt: str, dtype) -> 
 
 
 def test_image_integer_types_fitting_int16_become_int16(tmp_path: Path) -> None:
-    image = sitk.GetImageFromArray(np.arange(2 * 3 * 4, dtype=np.uint16).reshape(2, 3, 4))
-    sitk.WriteImage(image, str(tmp_path / "u.mha"))
-    assert load_ct(tmp_path / "u.mha").hu.dtype == np.int16
-    big = sitk.GetImageFromArray(np.full((2, 3, 4), 40000, dtype=np.int32))
-    sitk.WriteImage(big, str(tmp_path / "big.mha"))
+    values = np.arange(2 * 3 * 4, dtype=np.int32).reshape(2, 3, 4) - 1024
+    sitk.WriteImage(sitk.GetImageFromArray(values), str(tmp_path / "i32.mha"))
+    assert load_ct(tmp_path / "i32.mha").hu.dtype == np.int16
+    values = np.full((2, 3, 4), 40000, dtype=np.int32)
+    values[0, 0, 0] = -1000
+    sitk.WriteImage(sitk.GetImageFromArray(values), str(tmp_path / "big.mha"))
     assert load_ct(tmp_path / "big.mha").hu.dtype == np.float32
+
+
+def test_image_without_air_is_refused_as_not_hu(tmp_path: Path) -> None:
+    # a label map (values 0..3) has no voxel near air's -1000 HU: not a CT in HU
+    labels = np.zeros((6, 5, 4), dtype=np.uint8)
+    labels[1:3, 1:3, 1:3] = 3
+    sitk.WriteImage(sitk.GetImageFromArray(labels), str(tmp_path / "labels.nrrd"))
+    with pytest.raises(CTLoadError, match=r"no voxel below -500 HU \(lowest 0\).*label map"):
+        load_ct(tmp_path / "labels.nrrd")
 
 
 def test_image_2d_and_4d_refused(tmp_path: Path) -> None:
