@@ -53,3 +53,31 @@ def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     if len(out.faces) > max_faces:  # the simplifier may stop slightly above the target
         out = out.simplify_quadric_decimation(face_count=int(max_faces * 0.95))
     return out
+
+
+def mesh_from_mask(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *, smoothing_mm: float = 0.6,
+                   max_faces: int | None = None) -> trimesh.Trimesh:
+    """A smooth, closed lumen surface of a binary mask (LPS mm).
+
+    The mask is cropped to its box (with a margin, so the surface closes), blurred by a Gaussian of
+    ``smoothing_mm`` (per-axis sigma from the voxel size) and cut at 0.5 by marching cubes.
+    """
+    from scipy import ndimage
+
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 3 or not mask.any():
+        raise ValueError("the mask is empty: no surface to extract")
+    m = np.asarray(ct_T_ijk, dtype=np.float64)
+    spacing = np.linalg.norm(m[:3, :3], axis=0)
+    idx = np.argwhere(mask)
+    pad = 3
+    lo = idx.min(axis=0)
+    hi = idx.max(axis=0) + 1
+    crop = np.zeros(tuple(hi - lo + 2 * pad), dtype=np.float32)
+    crop[pad:-pad, pad:-pad, pad:-pad] = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    if smoothing_mm > 0:
+        crop = ndimage.gaussian_filter(crop, sigma=smoothing_mm / spacing)
+    crop_T_ijk = m.copy()
+    crop_T_ijk[:3, 3] = m[:3, :3] @ (lo - pad) + m[:3, 3]
+    mesh = mesh_from_levelset(crop, crop_T_ijk, 0.5, inside_is_low=False)
+    return decimate(mesh, max_faces) if max_faces else mesh

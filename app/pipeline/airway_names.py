@@ -1,0 +1,117 @@
+"""Anatomical names and registration landmarks for an unnamed airway tree.
+
+Rules (LPS: +x patient left, +y posterior, +z superior), after the lobar labelling of peer
+tools, each applied only when the topology allows it:
+
+- the root is the trachea; its two largest children (by subtree length) are the main bronchi,
+  the right one (RMB) on the -x side;
+- RMB -> RUL (subtree centroid highest) and BronInt (the other, larger remaining subtree);
+- BronInt -> RML (subtree centroid most anterior, -y) and RLL;
+- LMB -> LUL (subtree centroid higher) and LLL;
+- LUL -> Lingula (subtree centroid lower) and the upper division (unnamed).
+
+Segmental names are not assigned yet. Landmarks are the bifurcations at the distal ends of the
+trachea, RMB, BronInt, LMB and LUL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.pipeline.airway_tree import AirwayTree
+
+__all__ = ["Landmark", "NamingResult", "name_branches"]
+
+
+@dataclass(frozen=True)
+class Landmark:
+    """A registration landmark: a bifurcation point (LPS mm) at the end of ``branch_id``."""
+
+    key: str
+    description: str
+    branch_id: int
+    point_ct: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class NamingResult:
+    tree: AirwayTree
+    landmarks: tuple[Landmark, ...]
+    notes: tuple[str, ...]
+
+
+_LANDMARKS = (
+    ("carina", "main carina", "Trachea"),
+    ("rmb_bifurcation", "right upper lobe carina (RUL / bronchus intermedius)", "RMB"),
+    ("bronint_bifurcation", "right middle lobe carina (RML / RLL)", "BronInt"),
+    ("lmb_bifurcation", "left secondary carina (LUL / LLL)", "LMB"),
+    ("lul_bifurcation", "lingular carina (upper division / lingula)", "LUL"),
+)
+
+
+def _subtree(tree: AirwayTree, bid: int) -> list[int]:
+    out, stack = [], [bid]
+    while stack:
+        b = stack.pop()
+        out.append(b)
+        stack.extend(tree[b].child_ids)
+    return out
+
+
+def _subtree_length(tree: AirwayTree, bid: int) -> float:
+    return sum(tree[b].length_mm for b in _subtree(tree, bid))
+
+
+def _centroid(tree: AirwayTree, bid: int) -> NDArray[np.float64]:
+    pts = np.concatenate([tree[b].points for b in _subtree(tree, bid)])
+    return pts.mean(axis=0)
+
+
+def name_branches(tree: AirwayTree) -> NamingResult:
+    """Return ``tree`` with anatomical names, its landmarks, and notes on what was not named."""
+    names: dict[int, str] = {0: "Trachea"}
+    notes: list[str] = []
+
+    def two_largest(bid: int) -> list[int] | None:
+        kids = list(tree[bid].child_ids)
+        if len(kids) < 2:
+            notes.append(f"{names.get(bid, bid)} does not bifurcate: names below it not assigned")
+            return None
+        if len(kids) > 2:
+            notes.append(f"{names[bid]} has {len(kids)} children; naming the two largest")
+        return sorted(kids, key=lambda c: _subtree_length(tree, c), reverse=True)[:2]
+
+    main = two_largest(0)
+    if main:
+        rmb, lmb = sorted(main, key=lambda c: _centroid(tree, c)[0])
+        names[rmb], names[lmb] = "RMB", "LMB"
+        rules = (
+            (rmb, "RUL", "BronInt", lambda c: -_centroid(tree, c)[2]),
+            (lmb, "LUL", "LLL", lambda c: -_centroid(tree, c)[2]),
+        )
+        for parent, first, second, key in rules:
+            kids = two_largest(parent)
+            if kids:
+                a, b = sorted(kids, key=key)
+                names[a], names[b] = first, second
+        if "BronInt" in names.values():
+            bi = next(k for k, v in names.items() if v == "BronInt")
+            kids = two_largest(bi)
+            if kids:
+                rml, rll = sorted(kids, key=lambda c: _centroid(tree, c)[1])
+                names[rml], names[rll] = "RML", "RLL"
+        if "LUL" in names.values():
+            lul = next(k for k, v in names.items() if v == "LUL")
+            kids = two_largest(lul)
+            if kids:
+                names[min(kids, key=lambda c: _centroid(tree, c)[2])] = "Lingula"
+    named = AirwayTree(tuple(replace(b, name=names.get(b.id)) for b in tree.branches))
+    by_name = named.names
+    landmarks = tuple(
+        Landmark(key, text, by_name[name], tuple(float(v) for v in named[by_name[name]].points[-1]))
+        for key, text, name in _LANDMARKS if name in by_name and named[by_name[name]].child_ids
+    )
+    return NamingResult(named, landmarks, tuple(notes))
