@@ -3,8 +3,8 @@
 The central airways (trachea to segmental bronchi) follow a seed-jittered anatomical table in
 LPS; below the segmental level the tree grows by Kitaoka-style rules (Kitaoka et al., J Appl
 Physiol 1999): a flow split ratio r sets the child diameters through d_child = d r^(1/n),
-n = 2.8, and the branching angles through cos(theta) = (1 + r^(4/n) - (1 - r)^(4/n)) /
-(2 r^(2/n)); each child is about three diameters long; each branching plane is turned about
+n = 3 (Murray), and the branching angles through cos(theta) = (1 + r^(4/n) - (1 - r)^(4/n)) /
+(2 r^(2/n)); each child is 3.5-4.5 diameters long; each branching plane is turned about
 90 degrees from its parent's. A child is kept only if it lies inside the lungs with a margin and
 clear of the other airways, so the tree stays confined to the lungs.
 """
@@ -25,7 +25,7 @@ __all__ = ["AirwayModel", "grow_airways", "WALL_FRACTION"]
 
 #: Airway wall thickness as a fraction of the lumen diameter (literature: 10-15 %).
 WALL_FRACTION = 0.12
-_DIAMETER_EXPONENT = 2.8
+_DIAMETER_EXPONENT = 3.0
 _MIN_RADIUS_MM = 0.6
 
 # key, parent key, anatomical name, direction (LPS, +x left, +y posterior, +z superior),
@@ -151,7 +151,7 @@ def grow_airways(rng: np.random.Generator, body: BodyModel, *, trachea_length_mm
     up = _unit([0.0, -np.sin(np.radians(rng.uniform(6, 12))), 1.0])  # trachea top is anterior
     down = -up
     trachea = _Node("Trachea", "Trachea", carina + trachea_length_mm * up, carina.copy(),
-                    trachea_radius_mm, trachea_radius_mm * rng.uniform(0.9, 0.96), 0,
+                    trachea_radius_mm, trachea_radius_mm * rng.uniform(0.95, 0.99), 0,
                     np.array([0.0, 1.0, 0.0]))
     nodes: dict[str, _Node] = {"Trachea": trachea}
 
@@ -159,7 +159,7 @@ def grow_airways(rng: np.random.Generator, body: BodyModel, *, trachea_length_mm
               ratio: float) -> _Node:
         r0 = parent.r_end * ratio
         node = _Node(key, name, parent.end.copy(), parent.end + length * direction, r0,
-                     r0 * rng.uniform(0.9, 0.96), parent.generation + 1,
+                     r0 * rng.uniform(0.96, 0.99), parent.generation + 1,
                      _unit(np.cross(parent.direction, direction)))
         parent.children.append(node)
         nodes[key] = node
@@ -217,7 +217,7 @@ def _segmental_generation(node: _Node) -> int:
 def _try_bifurcation(rng: np.random.Generator, parent: _Node, body: BodyModel,
                      occupancy: _Occupancy, uid_of: dict[int, int]) -> list[_Node]:
     d = parent.direction
-    minor = rng.uniform(0.32, 0.5)
+    minor = rng.uniform(0.36, 0.5)
     r_major = parent.r_end * (1 - minor) ** (1 / _DIAMETER_EXPONENT)
     r_minor = parent.r_end * minor ** (1 / _DIAMETER_EXPONENT)
     th_major, th_minor = _kitaoka_angle(1 - minor), _kitaoka_angle(minor)
@@ -236,7 +236,7 @@ def _try_bifurcation(rng: np.random.Generator, parent: _Node, body: BodyModel,
                 kids = []
                 for direction, r, length in zip(dirs, (r_major, r_minor), lengths, strict=True):
                     length = max(length * shrink, 3.0)
-                    r_end = r * rng.uniform(0.9, 0.97)
+                    r_end = r * rng.uniform(0.96, 0.99)
                     if r_end < _MIN_RADIUS_MM:
                         return []
                     kid = _Node("", None, parent.end.copy(), parent.end + length * direction,

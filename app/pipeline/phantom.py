@@ -55,7 +55,7 @@ __all__ = [
 ]
 
 #: Bump when the generated anatomy or image changes, so caches are rebuilt.
-PHANTOM_VERSION = 1
+PHANTOM_VERSION = 2
 
 #: Named voxel sizes (mm, in-plane x, in-plane y, slice).
 SIZES: dict[str, tuple[float, float, float]] = {
