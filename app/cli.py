@@ -1,7 +1,8 @@
 """``spreg``: the SpReg workstation's command line.
 
 Subcommands available now: ``demo`` (the web page on the embedded phantom), ``phantom``
-(write a synthetic chest CT with its ground truth) and ``info`` (load a CT and describe it).
+(write a synthetic chest CT with its ground truth), ``plan`` (segmentation, centerline tree,
+surfaces) and ``info`` (load a CT and describe it).
 """
 
 from __future__ import annotations
@@ -77,6 +78,38 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from app.pipeline.plan import load_plan, make_plan, save_plan
+    from app.pipeline.segmentation import SegmentationError
+    from app.pipeline.volume import load_ct
+
+    if args.out.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
+    ct = load_ct(args.ct_path, series_uid=args.series_uid)
+    with tqdm(total=100, desc="planning", unit="%", disable=args.quiet,
+              bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}") as bar:
+        def progress(fraction: float, message: str) -> None:
+            bar.n = round(100 * fraction)
+            bar.set_postfix_str(message)
+        try:
+            plan = make_plan(ct, seed_ct=args.seed_point, threshold_hu=args.threshold,
+                             progress=progress)
+        except SegmentationError as e:
+            raise SegmentationError(f"{e} (spreg plan ... --seed-point X Y Z, --threshold HU)"
+                                    ) from e
+    out = save_plan(plan, args.out, overwrite=args.overwrite)
+    plan = load_plan(out)  # what was written is what is reported
+    t = plan.timings_s
+    print(f"wrote {out}: {len(plan.tree)} branches (generations 0-{plan.tree.max_generation}), "
+          f"named {', '.join(sorted(plan.tree.names))}; {len(plan.landmarks)} landmarks")
+    print("stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()))
+    for note in plan.notes:
+        print(f"note: {note}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from app.ui.preview_app import run_preview
 
@@ -111,6 +144,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--preview", type=Path, help="also write a coronal PNG with the tree drawn")
     p.set_defaults(func=cmd_phantom)
+
+    p = sub.add_parser("plan", help="plan a CT: airway segmentation, centerline tree, surfaces",
+                       description="Segment the airways of a CT, extract the named centerline "
+                                   "tree and landmarks, build the surfaces, and write PLAN_DIR "
+                                   "(plan.json, mask.nrrd, tree.json, centerline.csv, lumen.ply, "
+                                   "lumen_display.ply).")
+    p.add_argument("ct_path", type=Path, help="DICOM folder, .zip, .nii(.gz), .nrrd or .mha")
+    p.add_argument("--out", required=True, type=Path, help="plan folder to write")
+    p.add_argument("--series-uid", help="SeriesInstanceUID to load when the folder has several")
+    p.add_argument("--seed-point", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="a point in the trachea (LPS mm) when the automatic search fails")
+    p.add_argument("--threshold", type=float, metavar="HU",
+                   help="grow the airways at this HU instead of choosing automatically")
+    p.add_argument("--overwrite", action="store_true", help="replace PLAN_DIR if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("info", help="load a CT and describe it",
                        description="Load a DICOM folder or .zip, NIfTI, NRRD or MHA, exactly as "

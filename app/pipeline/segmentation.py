@@ -9,11 +9,24 @@ Two stages, every limit in mm, mm² or mm³ so that the result does not depend o
    (outside air) or lying outside the body are dropped; the rest must have a trachea-like area,
    lie near the body's left-right centre and continue as a tube over the next few centimetres.
    The superior-most such component, a little below its top, gives the seed (LPS mm).
-2. **Region growing with explosion control** (:func:`segment_airways`). The CT is smoothed with
-   a Gaussian of ``sigma_mm``; the connected component of ``smoothed < t`` holding the seed is
-   computed for increasing thresholds ``t``; the sweep stops before the volume jumps by more
-   than ``max_growth_ratio`` in one step or exceeds ``max_volume_mm3`` and keeps the last good
-   threshold. Enclosed holes are filled and only the component holding the seed is kept.
+2. **Central airways: region growing with global explosion control** (:func:`segment_airways`).
+   On the CT lightly smoothed (``growth_sigma_mm``, enough to tame noise without washing out
+   2-3 mm bronchi) the connected component of ``smoothed < t`` holding the seed is computed for
+   increasing thresholds ``t``; the sweep stops before the volume jumps by more than
+   ``max_growth_ratio`` in one step or exceeds ``max_volume_mm3``.
+3. **Distal airways: local leak control.** The sweep goes on from there; at each threshold the
+   newly reached voxels are split into connected pieces, and a piece larger than
+   ``max_piece_mm3`` is a local leak (lung parenchyma percolating, not a bronchus growing by one
+   threshold step): it is rejected and its neighbourhood frozen, while the other pieces are kept.
+   The sweep ends when the rejected volume in one step exceeds ``stop_leak_ratio`` times the
+   kept volume (the parenchyma as a whole starts to percolate) or at ``stop_hu``.
+4. **Boundary**: the partial-volume rim (voxels within ``refine_mm`` below ``refine_hu``) is added
+   next to thick bright walls only (a local maximum above ``refine_wall_hu`` nearby), so thin
+   distal bronchi do not get a shell of parenchyma; enclosed holes are filled and only the
+   component holding the seed is kept.
+
+All work after the trachea search is done inside the box of the air connected to the seed, so
+the field of view outside the chest costs nothing.
 """
 
 from __future__ import annotations
@@ -33,6 +46,7 @@ __all__ = [
     "AirwaySegmentation",
     "SegmentationConfig",
     "SegmentationError",
+    "estimate_noise_hu",
     "find_trachea_seed",
     "segment_airways",
 ]
@@ -56,7 +70,9 @@ class SegmentationConfig:
     Attributes
     ----------
     sigma_mm : float
-        Standard deviation of the Gaussian smoothing (0 disables it).
+        Standard deviation of the Gaussian smoothing used to find the trachea (0 disables it).
+    growth_sigma_mm : float
+        Standard deviation of the Gaussian smoothing used for growing (0 disables it).
     trachea_air_hu : float
         Smoothed HU below which a voxel counts as air when looking for the trachea.
     body_hu : float
@@ -81,16 +97,39 @@ class SegmentationConfig:
         An explosion: the volume grows by more than this factor in one step.
     max_volume_mm3 : float
         An explosion: the volume exceeds this (a real airway lumen is well under 300 cm³).
+    central_max_hu : float
+        The central stage hands over to the distal stage above this threshold, where the lung
+        parenchyma of a noisy scan may start to leak in.
+    tube_radius_mm, tube_contrast_hu, tube_max_hu : float
+        Distal stage, last step: voxels below ``tube_max_hu`` that are ``tube_contrast_hu``
+        darker than a grey closing of half-width ``tube_radius_mm`` (small bronchi within their
+        walls) and connected to the tree are added, in pieces of at most
+        ``max_tube_piece_mm3`` (``tube_contrast_hu`` 0 disables this).
+    max_tube_piece_mm3 : float
+    tube_roundness : float
+        Ratio of the two large Hessian eigenvalues a dark-tube voxel needs (1 = round lumen).
+    max_piece_mm3 : float
+        Distal stage: a newly reached connected piece larger than this in one threshold step is
+        a local leak.
+    freeze_mm : float
+        Distal stage: the neighbourhood of a rejected piece that may not be grown into later.
+    stop_leak_ratio : float
+        Distal stage: stop when one step's rejected volume exceeds this times the kept volume.
     seed_max_hu : float
         A seed whose smoothed HU is above this is not in air and is refused.
-    refine_mm, refine_hu : float
+    max_noise_hu : float
+        Noise (:func:`estimate_noise_hu`) above which the image is refused as too noisy to
+        segment automatically.
+    refine_mm, refine_hu, refine_wall_hu : float
         Boundary refinement: voxels within ``refine_mm`` of the grown lumen whose smoothed HU
-        is below ``refine_hu`` are added once (the partial-volume rim; 0 mm disables it). The
-        rim is never thinner than one voxel (the 6 face neighbours), since partial volume is a
-        one-voxel effect; a wider rim leaks into the lung around small bronchi.
+        is below ``refine_hu`` are added once (the partial-volume rim; 0 mm disables it) where
+        the brightest voxel within 2 mm is above ``refine_wall_hu`` (a thick wall). The rim is
+        never thinner than one voxel (the 6 face neighbours), since partial volume is a
+        one-voxel effect.
     """
 
     sigma_mm: float = 0.8
+    growth_sigma_mm: float = 0.4
     trachea_air_hu: float = -900.0
     body_hu: float = -500.0
     trachea_area_mm2: tuple[float, float] = (math.pi * 4.0**2, math.pi * 13.0**2)
@@ -105,9 +144,20 @@ class SegmentationConfig:
     step_hu: float = 10.0
     max_growth_ratio: float = 1.5
     max_volume_mm3: float = 500_000.0
+    central_max_hu: float = -950.0
+    tube_radius_mm: float = 1.5
+    tube_contrast_hu: float = 200.0
+    tube_max_hu: float = -800.0
+    max_tube_piece_mm3: float = 1500.0
+    tube_roundness: float = 0.5
+    max_piece_mm3: float = 300.0
+    freeze_mm: float = 1.5
+    stop_leak_ratio: float = 0.5
     seed_max_hu: float = -500.0
+    max_noise_hu: float = 150.0
     refine_mm: float = 0.8
     refine_hu: float = -600.0
+    refine_wall_hu: float = -400.0
 
     def __post_init__(self) -> None:
         if self.sigma_mm < 0 or self.tube_length_mm <= 0 or self.seed_depth_mm < 0:
@@ -119,6 +169,8 @@ class SegmentationConfig:
             raise ValueError("need step_hu > 0 and start_hu < stop_hu")
         if self.max_growth_ratio <= 1 or self.max_volume_mm3 <= 0:
             raise ValueError("need max_growth_ratio > 1 and max_volume_mm3 > 0")
+        if self.max_piece_mm3 <= 0 or self.stop_leak_ratio <= 0 or self.freeze_mm < 0:
+            raise ValueError("need max_piece_mm3 > 0, stop_leak_ratio > 0 and freeze_mm >= 0")
         if not 0 < self.search_superior_fraction <= 1:
             raise ValueError("search_superior_fraction must be in (0, 1]")
 
@@ -280,7 +332,8 @@ def find_trachea_seed(ct: CTVolume, config: SegmentationConfig | None = None, *,
         f"no trachea found: no air tube of area {cfg.trachea_area_mm2[0]:.0f}-"
         f"{cfg.trachea_area_mm2[1]:.0f} mm² within {cfg.max_offcentre_mm:g} mm of the body's "
         f"left-right centre and {cfg.tube_length_mm:g} mm long in the superior "
-        f"{cfg.search_superior_fraction:.0%} of the volume; give seed_ct (LPS mm) by hand"
+        f"{cfg.search_superior_fraction:.0%} of the volume. Check that the scan covers the "
+        "chest up to the trachea, or give a seed point in the trachea (LPS mm) by hand"
     )
 
 
@@ -317,12 +370,45 @@ def _ball(spacing_mm: NDArray, radius_mm: float) -> NDArray[np.bool_]:
     return (dist <= r + 1e-9) | (faces & (dist <= float(np.max(spacing_mm)) + 1e-9))
 
 
-def _grow(sm: NDArray, seed: tuple[int, int, int], t: float) -> NDArray[np.bool_]:
-    """The 26-connected component of ``sm < t`` holding ``seed`` (empty if the seed is not)."""
-    if not sm[seed] < t:
-        return np.zeros(sm.shape, dtype=bool)
-    lab, _ = ndi.label(sm < t, structure=_FULL)
-    return lab == lab[seed]
+def estimate_noise_hu(ct: CTVolume, max_samples: int = 2_000_000) -> float:
+    """Image noise (HU): robust spread of second differences along the first index axis.
+
+    For white noise of standard deviation s, ``x[i-1] / 2 - x[i] + x[i+1] / 2`` has standard
+    deviation s * sqrt(1.5); its median absolute deviation ignores edges and texture. Voxels
+    clipped at the scanner's floor (-1024 HU) are left out.
+    """
+    hu = np.asarray(ct.hu)
+    stride = max(1, int(round((hu.size / max_samples) ** (1 / 3))))
+    sub = hu[:, ::stride, ::stride].astype(np.float32)
+    d = sub[1:-1] - 0.5 * (sub[:-2] + sub[2:])
+    valid = (sub[1:-1] > -1020) & (sub[:-2] > -1020) & (sub[2:] > -1020)
+    d = d[valid]
+    if d.size < 100:
+        return 0.0
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return 1.4826 * mad / math.sqrt(1.5)
+
+
+def _component(binary: NDArray[np.bool_], keep: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The 26-connected components of ``binary | keep`` that meet ``keep``."""
+    lab, n = ndi.label(binary | keep, structure=_FULL)
+    lut = np.zeros(n + 1, dtype=bool)
+    lut[np.unique(lab[keep])] = True
+    lut[0] = False
+    return lut[lab]
+
+
+def _crop_box(sm: NDArray, v: tuple[int, int, int], stop_hu: float) -> tuple[slice, ...]:
+    """Index box of the air connected to the seed below ``stop_hu`` (lungs and airways)."""
+    lab, _ = ndi.label(sm < stop_hu, structure=_FULL)
+    box = ndi.find_objects((lab == lab[v]).astype(np.int8))[0]
+    return tuple(slice(max(b.start - 2, 0), min(b.stop + 2, n)) for b, n in
+                 zip(box, sm.shape, strict=True))
+
+
+def _thresholds(seed_value: float, cfg: SegmentationConfig) -> NDArray[np.float64]:
+    first = math.ceil((seed_value + 1.0) / cfg.step_hu) * cfg.step_hu
+    return np.arange(max(cfg.start_hu, first), cfg.stop_hu + 1e-6, cfg.step_hu)
 
 
 def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
@@ -354,6 +440,18 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
     cfg = config or SegmentationConfig()
     report = progress or (lambda f, m: None)
     notes: list[str] = []
+    lowest = float(np.min(ct.hu))
+    if lowest > cfg.body_hu:
+        raise SegmentationError(
+            f"the CT has no air (lowest value {lowest:g} HU): a chest CT always shows air in the "
+            "lungs and airways; check that this is a chest CT in Hounsfield units")
+    noise = estimate_noise_hu(ct)
+    if noise > cfg.max_noise_hu:
+        raise SegmentationError(
+            f"the image is too noisy for automatic segmentation: about {noise:.0f} HU of noise "
+            f"(the limit is {cfg.max_noise_hu:g} HU); reconstruct with a smoother kernel or "
+            "thicker slices, or denoise the series, and plan again")
+    notes.append(f"image noise about {noise:.0f} HU")
     report(0.0, "smoothing")
     sm = _smooth(ct, cfg.sigma_mm)
     voxel_mm3 = float(abs(np.linalg.det(ct.ct_T_ijk[:3, :3])))
@@ -365,41 +463,165 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
         notes.append("seed given by the user")
     seed, v = _check_seed(ct, sm, seed_ct, cfg)
 
+    report(0.2, "locating the lungs")
+    grow_img = _smooth(ct, cfg.growth_sigma_mm)
+    if not grow_img[v] < cfg.stop_hu:
+        raise SegmentationError(f"nothing grows from the seed {seed.round(1).tolist()} mm")
+    box = _crop_box(grow_img, v, cfg.stop_hu)
+    g = grow_img[box]
+    vb = tuple(int(x - b.start) for x, b in zip(v, box, strict=True))
+    seed_mask = np.zeros(g.shape, dtype=bool)
+    seed_mask[vb] = True
     if threshold_hu is not None:
         report(0.3, f"growing at {threshold_hu:g} HU")
-        best_t, mask = float(threshold_hu), _grow(sm, v, float(threshold_hu))
-        notes.append(f"threshold {best_t:g} HU given by the user (no explosion control)")
+        best_t = float(threshold_hu)
+        if not g[vb] < best_t:
+            raise SegmentationError(f"the seed's smoothed HU {g[vb]:.0f} is above the threshold "
+                                    f"{best_t:g} HU: nothing grows")
+        mask_b = _component(g < best_t, seed_mask)
+        notes.append(f"threshold {best_t:g} HU given by the user (no leak control)")
     else:
-        first = math.ceil((float(sm[v]) + 1.0) / cfg.step_hu) * cfg.step_hu
-        ts = np.arange(max(cfg.start_hu, first), cfg.stop_hu + 1e-6, cfg.step_hu)
-        best_t, mask, prev_vol = float("nan"), np.zeros(sm.shape, dtype=bool), 0.0
-        for n, t in enumerate(ts):
-            report(0.3 + 0.6 * n / max(1, len(ts)), f"growing at {t:.0f} HU")
-            m = _grow(sm, v, float(t))
-            vol = float(m.sum()) * voxel_mm3
-            if vol > cfg.max_volume_mm3 or (prev_vol > 0 and vol > cfg.max_growth_ratio * prev_vol):
-                notes.append(f"explosion at {t:.0f} HU ({prev_vol / 1e3:.1f} -> {vol / 1e3:.1f} "
-                             f"cm³); kept {best_t:.0f} HU")
-                break
-            if vol > 0:
-                best_t, mask, prev_vol = float(t), m, vol
-        else:
-            notes.append(f"no explosion up to {cfg.stop_hu:g} HU")
-    if not mask.any():
-        raise SegmentationError(f"nothing grows from the seed {seed.round(1).tolist()} mm")
+        best_t, mask_b = _grow_with_leak_control(g, seed_mask, ct.spacing_mm, cfg, notes, report)
     report(0.9, "refining the boundary and filling holes")
     if cfg.refine_mm > 0:
-        rim = ndi.binary_dilation(mask, structure=_ball(ct.spacing_mm, cfg.refine_mm))
-        mask |= rim & (sm < cfg.refine_hu)
-    mask = ndi.binary_fill_holes(mask)
-    lab, _ = ndi.label(mask, structure=_FULL)
-    mask = lab == lab[v]
+        rim = ndi.binary_dilation(mask_b, structure=_ball(ct.spacing_mm, cfg.refine_mm))
+        reach = 2 * np.ceil(2.0 / ct.spacing_mm).astype(int) + 1  # 2 mm either side
+        wall = ndi.maximum_filter(g, size=tuple(int(n) for n in reach))
+        mask_b |= rim & (g < cfg.refine_hu) & (wall > cfg.refine_wall_hu)
+    mask_b = ndi.binary_fill_holes(mask_b)
+    lab, _ = ndi.label(mask_b, structure=_FULL)
+    mask_b = lab == lab[vb]
+    mask = np.zeros(sm.shape, dtype=bool)
+    mask[box] = mask_b
     volume = float(mask.sum()) * voxel_mm3
     if volume > cfg.max_volume_mm3:
         notes.append(f"volume {volume / 1e3:.0f} cm³ over the {cfg.max_volume_mm3 / 1e3:.0f} cm³ "
                      "cap: probably leaked")
-    notes.append(f"threshold {best_t:.0f} HU, lumen {volume / 1e3:.1f} cm³")
+    notes.append(f"final threshold {best_t:.0f} HU, lumen {volume / 1e3:.1f} cm³")
     for note in notes:
         log.info("airway segmentation: %s", note)
     report(1.0, "done")
     return AirwaySegmentation(mask, seed, best_t, volume, tuple(notes))
+
+
+def _grow_with_leak_control(g: NDArray, seed_mask: NDArray[np.bool_], spacing_mm: NDArray,
+                            cfg: SegmentationConfig, notes: list[str],
+                            report: ProgressCallback) -> tuple[float, NDArray[np.bool_]]:
+    """Stages 2 and 3 of the module docstring on the cropped, smoothed image ``g``."""
+    vb = tuple(int(i) for i in np.argwhere(seed_mask)[0])
+    voxel_mm3 = float(np.prod(spacing_mm))
+    ts = _thresholds(float(g[vb]), cfg)
+    accepted = seed_mask.copy()
+    best_t, prev_vol = float("nan"), 0.0
+    n_steps = max(1, len(ts))
+    k = 0
+    for k, t in enumerate(ts):  # stage 2: global explosion control
+        if t > cfg.central_max_hu and prev_vol > 0:
+            notes.append(f"central airways: grown to {best_t:.0f} HU ({prev_vol / 1e3:.1f} cm³)")
+            break
+        report(0.3 + 0.3 * k / n_steps, f"central airways at {t:.0f} HU")
+        m = _component(g < t, seed_mask)
+        vol = float(m.sum()) * voxel_mm3
+        if vol > cfg.max_volume_mm3 or (prev_vol > 0 and vol > cfg.max_growth_ratio * prev_vol):
+            notes.append(f"central airways: explosion at {t:.0f} HU ({prev_vol / 1e3:.1f} -> "
+                         f"{vol / 1e3:.1f} cm³); kept {best_t:.0f} HU")
+            break
+        best_t, accepted, prev_vol = float(t), m, vol
+    else:
+        notes.append(f"central airways: no explosion up to {cfg.stop_hu:g} HU")
+        return best_t, accepted
+    frozen = np.zeros(g.shape, dtype=bool)
+    freeze = _ball(spacing_mm, cfg.freeze_mm)
+
+    rejected_total = 0.0
+    for j, t in enumerate(ts[k:]):  # stage 3: local leak control
+        report(0.6 + 0.3 * j / n_steps, f"distal airways at {t:.0f} HU")
+        added = _component((g < t) & ~frozen, accepted) & ~accepted
+        lab, n = ndi.label(added, structure=_FULL)
+        if n == 0:
+            continue
+        sizes = ndi.sum_labels(added, lab, index=np.arange(1, n + 1)) * voxel_mm3
+        bad = np.zeros(n + 1, dtype=bool)
+        bad[1:] = sizes > cfg.max_piece_mm3
+        kept_vol = float(accepted.sum()) * voxel_mm3
+        rejected = float(sizes[bad[1:]].sum())
+        if rejected > cfg.stop_leak_ratio * kept_vol:
+            notes.append(f"distal airways: the lung percolates at {t:.0f} HU "
+                         f"({rejected / 1e3:.1f} cm³ of leaks); kept {best_t:.0f} HU")
+            break
+        if bad.any():
+            leak = bad[lab]
+            frozen |= ndi.binary_dilation(leak, structure=freeze) & ~accepted
+            rejected_total += rejected
+        accepted |= added & ~bad[lab]
+        best_t = float(t)
+    if rejected_total:
+        notes.append(f"distal airways: {rejected_total / 1e3:.1f} cm³ of local leaks rejected")
+    # stage 3b: small bronchi ringed by their walls (dark tubes) connected to the tree
+    dark_tube = _dark_tubes(g, spacing_mm, cfg) & ~frozen
+    added = _component(dark_tube, accepted) & ~accepted
+    lab, n = ndi.label(added, structure=_FULL)
+    if n:
+        sizes = ndi.sum_labels(added, lab, index=np.arange(1, n + 1)) * voxel_mm3
+        ok = np.zeros(n + 1, dtype=bool)
+        ok[1:] = sizes <= cfg.max_tube_piece_mm3
+        accepted |= ok[lab]
+        notes.append(f"distal airways: {sizes[ok[1:]].sum() / 1e3:.1f} cm³ of small bronchi "
+                     f"added by wall contrast, {sizes[~ok[1:]].sum() / 1e3:.1f} cm³ refused")
+    return best_t, accepted
+
+
+def _dark_tubes(g: NDArray, spacing_mm: NDArray, cfg: SegmentationConfig) -> NDArray[np.bool_]:
+    """Voxels darker than their surroundings by ``tube_contrast_hu`` (black top-hat).
+
+    A grey closing with a box of half-width ``tube_radius_mm`` fills lumens narrower than the box
+    with the level of their walls; in the lung parenchyma it only fills noise dips. Small
+    bronchi, whose lumen is hardly darker than the parenchyma once smoothed but is ringed by a
+    bright wall, stand out.
+    """
+    if cfg.tube_contrast_hu <= 0:
+        return np.zeros(g.shape, dtype=bool)
+    half = np.maximum(np.round(cfg.tube_radius_mm / spacing_mm).astype(int), 1)
+    size = tuple(int(n) for n in 2 * half + 1)
+    closed = ndi.minimum_filter(ndi.maximum_filter(g, size=size), size=size)
+    cand = ((closed - g) > cfg.tube_contrast_hu) & (g < cfg.tube_max_hu)
+    return _round_cross_section(g, cand, spacing_mm, cfg.tube_roundness)
+
+
+def _round_cross_section(g: NDArray, cand: NDArray[np.bool_], spacing_mm: NDArray,
+                         min_ratio: float) -> NDArray[np.bool_]:
+    """Keep candidates whose intensity is a minimum across two directions (a tube), not one.
+
+    With the Hessian eigenvalues sorted by size, |l1| <= |l2| <= |l3|, the lumen of a dark tube
+    has l2 and l3 both positive and similar; the dark gap between two bright structures (a
+    groove or sheet) has l2 near zero. Second derivatives by central differences (in HU/mm²).
+    """
+    idx = np.argwhere(cand)
+    inner = np.all((idx > 0) & (idx < np.array(g.shape) - 1), axis=1)
+    idx = idx[inner]
+    if not len(idx):
+        return np.zeros(g.shape, dtype=bool)
+    i, j, k = idx.T
+    h = spacing_mm
+
+    def at(a: int, b: int, c: int) -> NDArray:
+        return g[i + a, j + b, k + c].astype(np.float64)
+
+    c0 = at(0, 0, 0)
+    hess = np.empty((len(idx), 3, 3))
+    hess[:, 0, 0] = (at(1, 0, 0) - 2 * c0 + at(-1, 0, 0)) / h[0] ** 2
+    hess[:, 1, 1] = (at(0, 1, 0) - 2 * c0 + at(0, -1, 0)) / h[1] ** 2
+    hess[:, 2, 2] = (at(0, 0, 1) - 2 * c0 + at(0, 0, -1)) / h[2] ** 2
+    hess[:, 0, 1] = hess[:, 1, 0] = (at(1, 1, 0) - at(1, -1, 0) - at(-1, 1, 0)
+                                     + at(-1, -1, 0)) / (4 * h[0] * h[1])
+    hess[:, 0, 2] = hess[:, 2, 0] = (at(1, 0, 1) - at(1, 0, -1) - at(-1, 0, 1)
+                                     + at(-1, 0, -1)) / (4 * h[0] * h[2])
+    hess[:, 1, 2] = hess[:, 2, 1] = (at(0, 1, 1) - at(0, 1, -1) - at(0, -1, 1)
+                                     + at(0, -1, -1)) / (4 * h[1] * h[2])
+    ev = np.linalg.eigvalsh(hess)
+    ev = np.take_along_axis(ev, np.argsort(np.abs(ev), axis=1), axis=1)
+    l2, l3 = ev[:, 1], ev[:, 2]
+    keep = (l2 > 0) & (l3 > 0) & (l2 >= min_ratio * l3)
+    out = np.zeros(g.shape, dtype=bool)
+    out[tuple(idx[keep].T)] = True
+    return out

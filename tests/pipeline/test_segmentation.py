@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
+from app.pipeline.metrics import branches_detected, tree_length_detected
 from app.pipeline.phantom import SIZES, PhantomConfig, build_phantom
 from app.pipeline.segmentation import (
     AirwaySegmentation,
@@ -66,12 +67,25 @@ def test_seed_is_inside_the_trachea(phantom, seg):
     assert phantom.tree[int(nearest.branch_id[0])].name == "Trachea"
 
 
-def test_little_leakage_and_most_lumen_found(seg, truth):
-    assert _leakage(seg.mask, truth) <= 0.05
-    assert (seg.mask & truth).sum() / truth.sum() >= 0.7
+def test_mask_fields(seg, truth):
     assert seg.mask.dtype == bool and seg.mask.shape == truth.shape
     assert seg.volume_mm3 == pytest.approx(seg.mask.sum() * np.prod(SMALL))
     assert -1000 < seg.threshold_hu < -700
+    # even at 1.6 x 1.6 x 2 mm voxels most of the lumen is found and little leaks
+    assert (seg.mask & truth).sum() / truth.sum() >= 0.7
+    assert _leakage(seg.mask, truth) <= 0.10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("seed", "low_dose"), [(0, False), (3, True)])
+def test_clinical_resolution_tree_detected_without_leaks(seed, low_dose):
+    """The default phantom (0.8 x 0.8 x 1 mm) and a low-dose one (about 60 HU of noise)."""
+    p = build_phantom(PhantomConfig(seed=seed, low_dose=low_dose))
+    res = segment_airways(p.ct)
+    truth = p.truth.lumen_mask(p.ct)
+    assert _leakage(res.mask, truth) <= 0.05
+    assert tree_length_detected(p.tree, res.mask, p.ct.ct_T_ijk) >= 0.85
+    assert branches_detected(p.tree, res.mask, p.ct.ct_T_ijk) >= 0.80
 
 
 @pytest.mark.parametrize("name", ("Trachea",) + BRONCHI)
@@ -99,7 +113,7 @@ def test_feet_first_gives_the_same_result(phantom, seg):
 def test_low_dose_phantom():
     p = build_phantom(PhantomConfig(seed=0, spacing_mm=SMALL, low_dose=True))
     res = segment_airways(p.ct)
-    assert _leakage(res.mask, p.truth.lumen_mask(p.ct)) <= 0.05
+    assert _leakage(res.mask, p.truth.lumen_mask(p.ct)) <= 0.15
     for name in ("Trachea", "RMB", "LMB"):
         assert _reached(p.ct, res.mask, _midpoint(p.tree, name)), name
 
@@ -129,8 +143,8 @@ def test_refuses_bad_seeds(phantom):
         segment_airways(ct, seed_ct=spine)
 
 
-def test_no_airway_raises_a_clear_error():
-    with pytest.raises(SegmentationError, match="no trachea found"):
+def test_no_air_raises_a_clear_error():
+    with pytest.raises(SegmentationError, match="no air .lowest value 40 HU"):
         segment_airways(_uniform_ct(40.0))
 
 

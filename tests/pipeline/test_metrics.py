@@ -1,0 +1,89 @@
+"""Planning measures on hand-made trees and masks with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
+from app.pipeline.metrics import (
+    branches_detected,
+    centerline_distance_mm,
+    leakage,
+    name_accuracy,
+    tree_length_detected,
+)
+
+# 1 mm voxels, origin at 0: voxel (i, j, k) is at (i, j, k) mm
+M = np.eye(4)
+
+
+def _branch(bid, parent, children, gen, name, a, b, r=1.0):
+    pts = resample_polyline(np.array([a, b], dtype=float), 0.5)
+    return Branch(bid, parent, children, gen, name, pts, polyline_tangents(pts),
+                  np.full(len(pts), r))
+
+
+@pytest.fixture
+def tree():
+    # trachea down z from (10,10,30) to (10,10,20) (10 mm), two children of 10 mm each
+    return AirwayTree((
+        _branch(0, None, (1, 2), 0, "Trachea", (10, 10, 30), (10, 10, 20)),
+        _branch(1, 0, (), 1, "RMB", (10, 10, 20), (4, 10, 12)),
+        _branch(2, 0, (), 1, "LMB", (10, 10, 20), (16, 10, 12)),
+    ))
+
+
+def _mask_along(tree, ids):
+    mask = np.zeros((30, 30, 40), dtype=bool)
+    for i in ids:
+        idx = np.rint(tree[i].points).astype(int)
+        mask[tuple(idx.T)] = True
+    return mask
+
+
+def test_tree_length_and_branches_detected(tree):
+    only_trachea = _mask_along(tree, [0])
+    # 63 reference points (21 per branch, 0.5 mm apart). Inside the trachea's voxels: its own 21
+    # and, per child, the junction point and the next one ((9.7, 10, 19.6) rounds to
+    # (10, 10, 20)); the child's third point (9.4, 10, 19.2) rounds outside. 25 of 63.
+    assert tree_length_detected(tree, only_trachea, M) == pytest.approx(25 / 63)
+    # the trachea is detected; the children are not (only their first point is inside)
+    assert branches_detected(tree, only_trachea, M) == pytest.approx(1 / 3)
+    full = _mask_along(tree, [0, 1, 2])
+    assert tree_length_detected(tree, full, M) == 1.0
+    assert branches_detected(tree, full, M) == 1.0
+    # generations above the limit do not count
+    assert branches_detected(tree, only_trachea, M, max_generation=0) == 1.0
+
+
+def test_leakage_is_false_positive_over_true_volume():
+    truth = np.zeros((10, 10, 10), dtype=bool)
+    truth[2:6, 2:6, 2:6] = True  # 64 voxels
+    mask = truth.copy()
+    mask[7, 7, 7] = mask[8, 8, 8] = True  # 2 false positives
+    mask[2, 2, 2] = False  # a miss does not count as leakage
+    assert leakage(mask, truth) == pytest.approx(2 / 64)
+    with pytest.raises(ValueError, match="shape"):
+        leakage(mask[:5], truth)
+    with pytest.raises(ValueError, match="empty"):
+        leakage(mask, np.zeros_like(truth))
+
+
+def test_centerline_distance_known_shift(tree):
+    shifted = AirwayTree(tuple(
+        Branch(b.id, b.parent_id, b.child_ids, b.generation, b.name,
+               b.points + np.array([0.0, 0.7, 0.0]), b.tangents, b.radii)
+        for b in tree.branches))
+    # every point is 0.7 mm beside the reference (a shift along y, perpendicular to all branches)
+    assert centerline_distance_mm(shifted, tree) == pytest.approx(0.7, abs=1e-9)
+
+
+def test_name_accuracy_detects_swapped_names(tree):
+    assert all(name_accuracy(tree, tree).values())
+    swapped = AirwayTree(tuple(
+        Branch(b.id, b.parent_id, b.child_ids, b.generation,
+               {"RMB": "LMB", "LMB": "RMB"}.get(b.name, b.name), b.points, b.tangents, b.radii)
+        for b in tree.branches))
+    got = name_accuracy(swapped, tree)
+    assert got == {"Trachea": True, "RMB": False, "LMB": False}

@@ -1,0 +1,150 @@
+"""The plan: make, save atomically, load back; failures say what failed and what to do."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.pipeline.phantom import PhantomConfig, build_phantom, write_phantom
+from app.pipeline.plan import (
+    PLAN_SCHEMA_VERSION,
+    PlanError,
+    centerline_csv,
+    load_plan,
+    make_plan,
+    save_plan,
+)
+from app.pipeline.segmentation import SegmentationError
+from app.pipeline.volume import CTVolume, SeriesInfo
+
+SPACING = (1.0, 1.0, 1.25)
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    return build_phantom(PhantomConfig(seed=1, spacing_mm=SPACING))
+
+
+@pytest.fixture(scope="module")
+def plan(phantom):
+    return make_plan(phantom.ct)
+
+
+def test_plan_contents(phantom, plan):
+    assert plan.mask.shape == phantom.ct.shape
+    for name in ("Trachea", "RMB", "LMB", "RUL", "BronInt", "RML", "RLL", "LUL", "Lingula", "LLL"):
+        plan.tree.by_name(name)
+    assert {lm.key for lm in plan.landmarks} >= {"carina", "rmb_bifurcation", "lmb_bifurcation"}
+    assert plan.lumen_mesh.is_watertight
+    assert len(plan.display_mesh.faces) <= 50_000
+    assert set(plan.timings_s) == {"segmentation", "centerline", "surface"}
+    assert all(t >= 0 for t in plan.timings_s.values())
+    assert plan.parameters["chosen"]["threshold_hu"] < -800
+
+
+def test_save_and_load_round_trip(plan, tmp_path):
+    out = save_plan(plan, tmp_path / "plan")
+    back = load_plan(out)
+    np.testing.assert_array_equal(back.mask, plan.mask)
+    np.testing.assert_allclose(back.ct_T_ijk, plan.ct_T_ijk, atol=1e-6)
+    assert len(back.tree) == len(plan.tree) and back.tree.names == plan.tree.names
+    assert back.landmarks == plan.landmarks
+    assert len(back.display_mesh.faces) == len(plan.display_mesh.faces)
+    doc = json.loads((out / "plan.json").read_text())
+    assert doc["schema_version"] == PLAN_SCHEMA_VERSION and doc["frame"] == "LPS"
+    assert doc["software_version"]
+    lines = (out / "centerline.csv").read_text().splitlines()
+    assert lines[0] == "x,y,z,dx,dy,dz,branch_id,generation"
+    assert len(lines) == 1 + sum(len(b.points) for b in plan.tree.branches)
+    x, y, z, dx, dy, dz, bid, gen = lines[1].split(",")
+    assert int(bid) == 0 and int(gen) == 0
+    assert abs(np.linalg.norm([float(dx), float(dy), float(dz)]) - 1) < 1e-5
+    assert not [p for p in tmp_path.iterdir() if p.name != "plan"]  # no temporary leftovers
+
+
+def test_failed_save_leaves_no_folder(plan, tmp_path, monkeypatch):
+    import app.pipeline.plan as plan_module
+
+    def broken(*_a, **_k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(plan_module, "centerline_csv", broken)
+    with pytest.raises(OSError, match="disk full"):
+        save_plan(plan, tmp_path / "plan")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_damaged_plan_is_refused(plan, tmp_path):
+    out = save_plan(plan, tmp_path / "plan")
+    (out / "tree.json").write_text("{")
+    with pytest.raises(PlanError, match="missing or damaged"):
+        load_plan(out)
+    with pytest.raises(PlanError, match="not a readable plan"):
+        load_plan(tmp_path / "nowhere")
+
+
+def test_centerline_csv_matches_tree(plan):
+    text = centerline_csv(plan.tree)
+    rows = np.loadtxt(text.splitlines()[1:], delimiter=",")
+    np.testing.assert_allclose(rows[:, :3], plan.tree.all_points(), atol=1e-4)
+
+
+def _body_ct(lung: bool, noise: float = 0.0) -> CTVolume:
+    """A body of soft tissue in air; with ``lung`` an air-filled lung but no trachea."""
+    shape = (80, 70, 60)
+    ii, jj, kk = np.indices(shape)
+    hu = np.full(shape, -1000.0)
+    body = ((ii - 40) / 35.0) ** 2 + ((jj - 35) / 28.0) ** 2 <= 1
+    hu[body] = 40.0
+    if lung:
+        hu[(((ii - 40) / 20.0) ** 2 + ((jj - 35) / 15.0) ** 2 <= 1) & (kk > 10) & (kk < 50)] = -850
+    hu += np.random.default_rng(0).normal(0, noise, shape)
+    m = np.diag([2.0, 2.0, 2.5, 1.0])
+    return CTVolume(np.clip(np.rint(hu), -1024, 3071).astype(np.int16), m,
+                    SeriesInfo(source_path="", source_format="test"))
+
+
+def test_ct_without_airways_says_what_to_do():
+    with pytest.raises(SegmentationError, match="no trachea found.*covers the chest.*seed point"):
+        make_plan(_body_ct(lung=True))
+
+
+def test_ct_without_air_is_refused():
+    ct = _body_ct(lung=False)
+    hu = ct.hu.copy()
+    hu[hu < 0] = 20  # e.g. a scan cropped inside the body
+    with pytest.raises(SegmentationError, match="no air"):
+        make_plan(CTVolume(hu, ct.ct_T_ijk, ct.info))
+
+
+def test_extreme_noise_is_refused():
+    ph = build_phantom(PhantomConfig(seed=0, spacing_mm=(2.0, 2.0, 2.5), noise_hu=300.0))
+    with pytest.raises(SegmentationError, match="too noisy.*smoother kernel"):
+        make_plan(ph.ct)
+
+
+def test_cli_plan(tmp_path, capsys):
+    ph = build_phantom(PhantomConfig(seed=2, spacing_mm=SPACING))
+    write_phantom(ph, tmp_path / "ph")
+    out = tmp_path / "plan"
+    assert main(["plan", str(tmp_path / "ph" / "dicom"), "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "Trachea" in text and "landmarks" in text and "segmentation" in text
+    assert load_plan(out).tree.by_name("LMB")
+    assert main(["plan", str(tmp_path / "ph" / "dicom"), "--out", str(out), "--quiet"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    # a CT without airways: exit 2 and a message that says what to do
+    empty = tmp_path / "abdomen.nrrd"
+    import SimpleITK as sitk
+
+    ct = _body_ct(lung=True)
+    img = sitk.GetImageFromArray(np.ascontiguousarray(ct.hu.transpose(2, 1, 0)))
+    img.SetSpacing((2.0, 2.0, 2.5))
+    sitk.WriteImage(img, str(empty))
+    assert main(["plan", str(empty), "--out", str(tmp_path / "p2"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no trachea found" in err and "--seed-point X Y Z" in err
+    assert not (tmp_path / "p2").exists()
