@@ -2,6 +2,7 @@
 
 - docs/phantom_coronal.png: the default phantom's coronal slice through the carina with the
   ground-truth tree drawn over it (colour = generation);
+- docs/plan_coronal.png: the same slice with the tree planned from the CT;
 - docs/preview_page.png: the web page of ``make demo``.
 """
 
@@ -14,6 +15,7 @@ from pathlib import Path
 from PIL import Image
 
 from app.pipeline.phantom import PhantomConfig, build_phantom
+from app.pipeline.plan import make_plan
 from app.pipeline.preview import coronal_preview
 
 DOCS = Path(__file__).resolve().parent
@@ -25,6 +27,10 @@ def main() -> None:
     ph = build_phantom(PhantomConfig())
     Image.fromarray(coronal_preview(ph.ct, ph.tree, max_width_px=640)).save(
         DOCS / "phantom_coronal.png", optimize=True)
+    plan = make_plan(ph.ct)
+    y = float(ph.tree[0].points[-1, 1])
+    Image.fromarray(coronal_preview(ph.ct, plan.tree, y_mm=y, max_width_px=640)).save(
+        DOCS / "plan_coronal.png", optimize=True)
 
     from playwright.sync_api import sync_playwright
 
@@ -41,6 +47,10 @@ def main() -> None:
             page.goto("http://127.0.0.1:8097")
             page.get_by_text("Not yet available").first.wait_for()
             time.sleep(20)  # software WebGL on 2 cores: let the mesh and slice arrive
+            for close in page.get_by_role("button").all():  # dismiss viser's WebGL notice
+                if (close.get_attribute("class") or "").find("CloseButton") >= 0:
+                    close.click()
+            time.sleep(2)
             page.screenshot(path=str(DOCS / "preview_page.png"))
             ctx.close()
     finally:

@@ -1,8 +1,9 @@
-"""The interim web page: the embedded phantom's airway surface, centerline tree and CT slices.
+"""The interim web page: the plan of the embedded phantom (surface, named tree, landmarks) and
+CT slices.
 
-Until the full workflow exists (planning, perception, traversal, registration, export), this page
-shows what works now and says plainly what does not. It only builds widgets and binds callbacks;
-all computation is in :mod:`app.pipeline`.
+Until the full workflow exists (perception, traversal, registration, export), this page shows
+what works now and says plainly what does not. It only builds widgets and binds callbacks; all
+computation is in :mod:`app.pipeline`.
 
 The 3D scene is drawn in metres (viser's default scale) with the carina at the origin; the
 patient frame underneath is LPS with +z superior.
@@ -19,8 +20,10 @@ import numpy as np
 import viser
 from scipy.spatial.transform import Rotation
 
+from app.pipeline.airway_names import Landmark
 from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.phantom import PhantomConfig, cached_phantom, load_phantom_truth
+from app.pipeline.plan import make_plan
 from app.pipeline.preview import (
     GENERATION_COLOURS,
     PLANES,
@@ -34,18 +37,18 @@ from app.pipeline.volume import CTVolume, load_ct
 log = logging.getLogger(__name__)
 
 M_PER_MM = 1e-3
-DISPLAY_MAX_FACES = 50_000
 
 NOT_YET = """\
 **Not yet available** in this version (coming in later releases):
 
-- automatic planning from the CT (airway segmentation, centerline tree, names)
+- loading your own CT from the page (use `spreg plan CT --out DIR` meanwhile)
 - AMAPT perception on the endoscope image
 - simulated robot, EM tracker and endoscope; autonomous traversal
 - DA-ICP registration and its quality report; export (JSON, ITK .tfm, DICOM REG, OpenIGTLink)
 - recorded sessions and their review
 
-What you see below is the phantom's **ground truth** (surface and centerline tree), not a plan.
+What you see is the **plan** made from the phantom's CT when this page started: airway surface,
+centerline tree with names, and registration landmarks.
 """
 
 
@@ -55,6 +58,7 @@ class _Handles:
     position: viser.GuiSliderHandle
     slice_image: viser.GuiImageHandle
     show_labels: viser.GuiCheckboxHandle
+    show_truth: viser.GuiCheckboxHandle | None
     labels: list = field(default_factory=list)
 
 
@@ -65,8 +69,14 @@ class PreviewApp:
     ----------
     ct : CTVolume
     tree : AirwayTree
+        The planned centerline tree (named).
     mesh_vertices_ct, mesh_faces : arrays
         Display mesh of the lumen (LPS mm; at most 50k faces keeps the browser responsive).
+    landmarks : sequence of Landmark
+    truth_tree : AirwayTree, optional
+        For a phantom, its ground-truth tree, shown on request for comparison.
+    notes : sequence of str
+        What planning decided, listed on the page.
     title : str
         Shown at the top of the panel.
     host, port : str, int
@@ -74,10 +84,14 @@ class PreviewApp:
     """
 
     def __init__(self, ct: CTVolume, tree: AirwayTree, mesh_vertices_ct: np.ndarray,
-                 mesh_faces: np.ndarray, *, title: str, host: str = "127.0.0.1",
-                 port: int = 8080) -> None:
+                 mesh_faces: np.ndarray, *, title: str, landmarks: tuple[Landmark, ...] = (),
+                 truth_tree: AirwayTree | None = None, notes: tuple[str, ...] = (),
+                 host: str = "127.0.0.1", port: int = 8080) -> None:
         self.ct = ct
         self.tree = tree
+        self.landmarks = tuple(landmarks)
+        self.truth_tree = truth_tree
+        self.notes = tuple(notes)
         self.slice_updated = threading.Event()
         self._lock = threading.Lock()
         self._origin_ct = tree[0].points[-1].copy()  # the carina
@@ -110,6 +124,16 @@ class PreviewApp:
             colours.append(np.broadcast_to(np.array(c, dtype=np.uint8), (len(p) - 1, 2, 3)))
         scene.add_line_segments("/airway/centerline", np.concatenate(segs).astype(np.float32),
                                 np.concatenate(colours), thickness=2.0, thickness_units="screen")
+        for lm in self.landmarks:
+            scene.add_icosphere(f"/landmarks/{lm.key}", radius=2.5 * M_PER_MM,
+                                color=(40, 90, 230),
+                                position=tuple(self._to_scene(np.array([lm.point_ct]))[0]))
+        if self.truth_tree is not None:
+            pts = [self._to_scene(b.points) for b in self.truth_tree.branches]
+            truth = np.concatenate([np.stack([p[:-1], p[1:]], axis=1) for p in pts])
+            self._truth_handle = scene.add_line_segments(
+                "/truth/centerline", truth.astype(np.float32), (20, 20, 20), thickness=1.5,
+                thickness_units="screen", visible=False)
 
     def _build_panel(self, title: str) -> _Handles:
         gui = self.server.gui
@@ -131,15 +155,22 @@ class PreviewApp:
                                       step=1.0, initial_value=round(float(self._origin_ct[1]), 1))
             slice_image = gui.add_image(np.zeros((8, 8), dtype=np.uint8), label="Slice",
                                         format="jpeg", jpeg_quality=85)
-        with gui.add_folder("Airway tree"):
+        with gui.add_folder("Plan"):
             t = self.tree
             gui.add_markdown(
                 f"{len(t)} branches, generations 0-{t.max_generation}, "
-                f"{t.total_length_mm() / 10:.0f} cm of centerline  \n"
+                f"{t.total_length_mm() / 10:.0f} cm of centerline, {len(self.landmarks)} "
+                "landmarks (blue)  \n"
                 "Colours: generation (red = trachea, orange = main bronchi, ...)"
             )
             show_labels = gui.add_checkbox("Show names", initial_value=True)
-        handles = _Handles(plane, position, slice_image, show_labels)
+            show_truth = None
+            if self.truth_tree is not None:
+                show_truth = gui.add_checkbox("Show ground truth (black)", initial_value=False)
+            if self.notes:
+                with gui.add_folder("Planning notes", expand_by_default=False):
+                    gui.add_markdown("\n".join(f"- {n}" for n in self.notes))
+        handles = _Handles(plane, position, slice_image, show_labels, show_truth)
         for br in self.tree.branches:
             if br.name and (br.generation <= 3 or br.name[:2] not in ("RB", "LB")):
                 mid = self._to_scene(br.points[len(br.points) // 2][None])[0]
@@ -163,6 +194,11 @@ class PreviewApp:
         def _(_event) -> None:
             for h in handles.labels:
                 h.visible = show_labels.value
+
+        if show_truth is not None:
+            @show_truth.on_update
+            def _(_event) -> None:
+                self._truth_handle.visible = show_truth.value
 
         return handles
 
@@ -202,22 +238,25 @@ class PreviewApp:
 
 def build_phantom_preview(config: PhantomConfig, *, host: str = "127.0.0.1",
                           port: int = 8080) -> PreviewApp:
-    """Build (or take from the cache) the phantom, load its DICOM series, and serve it."""
+    """Build (or take from the cache) the phantom, load its DICOM series, plan it, and serve it."""
     t0 = time.monotonic()
     folder = cached_phantom(config)
     ct = load_ct(folder / "dicom")
     truth = load_phantom_truth(folder)
-    step = max(0.6, float(ct.spacing_mm.min()))
-    mesh = truth.lumen_mesh(step_mm=step, max_faces=DISPLAY_MAX_FACES)
-    log.info("phantom ready in %.1f s (%s)", time.monotonic() - t0, folder)
-    title = (f"Embedded simulated patient: synthetic phantom, seed {config.seed} "
-             f"(CT read back from its DICOM series)")
-    return PreviewApp(ct, truth.tree, mesh.vertices, mesh.faces, title=title, host=host, port=port)
+    plan = make_plan(ct)
+    log.info("phantom planned in %.1f s (%s)", time.monotonic() - t0, folder)
+    title = (f"Embedded simulated patient: synthetic phantom, seed {config.seed}, planned from "
+             f"its DICOM series in {sum(plan.timings_s.values()):.0f} s")
+    mesh = plan.display_mesh
+    return PreviewApp(ct, plan.tree, mesh.vertices, mesh.faces, title=title,
+                      landmarks=plan.landmarks, truth_tree=truth.tree, notes=plan.notes,
+                      host=host, port=port)
 
 
 def run_preview(config: PhantomConfig, *, host: str = "127.0.0.1", port: int = 8080) -> None:
     """Serve the phantom preview until Ctrl-C."""
-    print("Preparing the embedded phantom (first run builds and caches it, about 15 s)...")
+    print("Preparing the embedded phantom and planning it (about 15 s; the first run also "
+          "builds and caches the phantom, about 15 s more)...")
     app = build_phantom_preview(config, host=host, port=port)
     shown = "localhost" if host in ("127.0.0.1", "localhost") else host
     print(f"SpReg workstation preview at http://{shown}:{app.port}  (Ctrl-C to stop)")

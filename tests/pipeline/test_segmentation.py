@@ -183,9 +183,9 @@ def test_real_ct_trachea_and_main_bronchi(shared_data):
     res = segment_airways(ct)
     m = res.mask
     inter = (m & label).sum()
-    assert 2 * inter / (m.sum() + label.sum()) >= 0.6  # measured 0.73
-    assert inter / label.sum() >= 0.5  # recall, measured 0.58
-    assert (m & ~label).sum() / label.sum() <= 0.1  # measured 0.016
+    assert 2 * inter / (m.sum() + label.sum()) >= 0.6  # measured 0.76
+    assert inter / label.sum() >= 0.5  # recall, measured 0.65
+    assert (m & ~label).sum() / label.sum() <= 0.1  # measured 0.057
     # both main bronchi: found label voxels more than 12 mm left and right of the seed
     ijk = np.argwhere(label & m)
     x = ct.ijk_to_ct(ijk)[:, 0]

@@ -55,6 +55,8 @@ def test_page_says_what_exists_and_what_does_not(page, app):
     page.get_by_text("Not yet available").first.wait_for()
     page.get_by_text("DA-ICP registration", exact=False).first.wait_for()
     page.get_by_text(f"{len(app.tree)} branches", exact=False).first.wait_for()
+    page.get_by_text(f"{len(app.landmarks)} landmarks", exact=False).first.wait_for()
+    page.get_by_text("Show ground truth").first.wait_for()
     assert page.locator("canvas").count() >= 1
 
 
