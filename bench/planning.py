@@ -5,9 +5,11 @@ clinical-size 512 x 512 x 400 phantom at 0.7 x 0.7 x 1.0 mm, each in a fresh pro
 its peak memory is its own, prints a table and writes ``bench/out/planning.json``.
 
 Measures (generations 0-6; ``app.pipeline.metrics``): TD, BD, leakage, centerline mean distance
-to truth (mm), lobar-name accuracy. The baseline in the same run is the central-airway stage
-alone (a single explosion-controlled threshold, ``SegmentationConfig`` with the distal stage off),
-so the gain of the distal stage is a ratio measured on the same machine.
+to truth (mm), lobar-name accuracy; per stage, time and peak traced memory (tracemalloc, which
+numpy reports its arrays to) besides the process's peak resident memory. The baseline in the
+same run is the central-airway stage alone (a single explosion-controlled threshold,
+``SegmentationConfig`` with the distal stage off), so the gain of the distal stage is a ratio
+measured on the same machine.
 """
 
 from __future__ import annotations
@@ -42,15 +44,28 @@ def _run(name: str, kwargs: dict, baseline: bool, queue) -> None:
     if baseline:
         cfg = PlanConfig(segmentation=SegmentationConfig(central_max_hu=-700.0,
                                                          tube_contrast_hu=0.0))
+    import tracemalloc
+
+    peaks: dict[str, float] = {}
+
+    def hook(stage: str, when: str) -> None:
+        if when == "start":
+            tracemalloc.reset_peak()
+        else:
+            peaks[stage] = tracemalloc.get_traced_memory()[1] / 2**30
+
+    tracemalloc.start()
     t0 = time.perf_counter()
-    plan = make_plan(ph.ct, config=cfg)
+    plan = make_plan(ph.ct, config=cfg, stage_hook=hook)
     t_plan = time.perf_counter() - t0
+    tracemalloc.stop()
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     s = score_planning(plan.mask, plan.tree, ph.truth.lumen_mask(ph.ct), ph.tree, ph.ct.ct_T_ijk)
     queue.put({
         "case": name + (" (baseline)" if baseline else ""), "shape": list(ph.ct.shape),
         "build_s": t_build, "plan_s": t_plan, "stages_s": plan.timings_s,
         "peak_gb": peak / 2**20, "peak_before_plan_gb": before / 2**20,
+        "stage_peak_gb": peaks,
         "td": s.tree_length_detected, "bd": s.branches_detected, "leakage": s.leakage,
         "centerline_mm": s.centerline_distance_mm, "names": s.name_accuracy,
         "branches": len(plan.tree), "true_branches": len(ph.tree),
@@ -71,7 +86,8 @@ def main(cases: list[str], baseline: bool) -> None:
             st = r["stages_s"]
             print(f"{r['case']:<26} {str(tuple(r['shape'])):>16} plan {r['plan_s']:5.1f} s "
                   f"(seg {st['segmentation']:.1f}, cl {st['centerline']:.1f}, "
-                  f"surf {st['surface']:.1f})  peak {r['peak_gb']:.1f} GB  "
+                  f"surf {st['surface']:.1f})  peak {r['peak_gb']:.1f} GB (stages "
+                  f"{max(r['stage_peak_gb'].values()):.1f})  "
                   f"TD {r['td']:.3f}  BD {r['bd']:.3f}  leak {r['leakage']:.3f}  "
                   f"cl {r['centerline_mm']:.2f} mm  names {r['names']:.0%}", flush=True)
     out = Path(__file__).resolve().parent / "out"

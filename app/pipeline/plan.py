@@ -90,25 +90,32 @@ class Plan:
 def make_plan(ct: CTVolume, *, config: PlanConfig | None = None,
               seed_ct: NDArray | None = None, threshold_hu: float | None = None,
               progress: Progress | None = None,
-              clock: Callable[[], float] = time.perf_counter) -> Plan:
+              clock: Callable[[], float] = time.perf_counter,
+              stage_hook: Callable[[str, str], None] | None = None) -> Plan:
     """Plan from a CT: segmentation, centerline tree, names and landmarks, surfaces.
 
     ``seed_ct`` (LPS mm, inside the trachea) and ``threshold_hu`` override the automatic choices
-    when they fail. ``progress(fraction, message)`` is called as stages advance.
+    when they fail. ``progress(fraction, message)`` is called as stages advance, and
+    ``stage_hook(stage, "start" | "end")`` around each stage (e.g. to measure its memory).
     """
     cfg = config or PlanConfig()
     report = progress or (lambda f, m: None)
     timings: dict[str, float] = {}
+
+    hook = stage_hook or (lambda name, when: None)
 
     def stage(name: str, lo: float, hi: float):
         def sub(f: float, message: str) -> None:
             report(lo + (hi - lo) * f, f"{name}: {message}")
         return sub
 
+    hook("segmentation", "start")
     t = clock()
     seg = segment_airways(ct, config=cfg.segmentation, seed_ct=seed_ct, threshold_hu=threshold_hu,
                           progress=stage("segmentation", 0.0, 0.5))
     timings["segmentation"] = clock() - t
+    hook("segmentation", "end")
+    hook("centerline", "start")
     t = clock()
     try:
         raw_tree = extract_centerline_tree(seg.mask, ct.ct_T_ijk, config=cfg.centerline,
@@ -118,12 +125,15 @@ def make_plan(ct: CTVolume, *, config: PlanConfig | None = None,
                         "point, threshold) and plan again.") from e
     named = name_branches(raw_tree)
     timings["centerline"] = clock() - t
+    hook("centerline", "end")
+    hook("surface", "start")
     t = clock()
     report(0.8, "surfaces: marching cubes")
     lumen = mesh_from_mask(seg.mask, ct.ct_T_ijk, smoothing_mm=cfg.surface_smoothing_mm)
     lumen = decimate(lumen, RENDER_MAX_FACES)
     display = decimate(lumen, DISPLAY_MAX_FACES)
     timings["surface"] = clock() - t
+    hook("surface", "end")
     report(1.0, f"plan ready: {len(named.tree)} branches")
     params = {"segmentation": asdict(cfg.segmentation), "centerline": asdict(cfg.centerline),
               "surface_smoothing_mm": cfg.surface_smoothing_mm,
