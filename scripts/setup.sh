@@ -4,8 +4,9 @@
 #   scripts/setup.sh          what the workstation needs
 #   scripts/setup.sh --test   the same plus the test tools (pytest, playwright, Debian's chromium)
 #
-# System packages are installed with apt-get only when run as root on Debian; otherwise the
-# script says what is missing and goes on (browser tests then skip with that reason).
+# System packages (libusb-1.0-0 for open3d-cpu; chromium for the browser tests) are installed
+# with apt-get only when run as root on Debian; otherwise the script says what is missing and
+# goes on (browser tests then skip with that reason).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -16,7 +17,7 @@ venv=${VENV:-.venv}
 python=${PYTHON:-python3}
 
 # --- system packages -------------------------------------------------------------------------
-apt_pkgs=()
+apt_pkgs=(libusb-1.0-0)  # open3d-cpu fails to import without it
 [ "$want_test" = 1 ] && apt_pkgs+=(chromium)
 missing=()
 for pkg in "${apt_pkgs[@]}"; do
