@@ -1,1 +1,1 @@
-"""sim layer (see DESIGN.md)."""
+"""The simulated patient, robot, EM tracker and camera (the embedded default)."""

@@ -1,0 +1,492 @@
+"""OpenIGTLink adapters: an EM tracker fed by TRANSFORM messages, and a transform sender.
+
+:class:`IgtlTracker` connects as a client to an OpenIGTLink server (PLUS ``PlusServer``,
+3D Slicer, a vendor bridge) and turns every TRANSFORM message of one device name into a
+:class:`~app.devices.base.TrackerSample`. ``pyigtl``'s own client keeps only the latest message
+per device name and never notices that the server went away, so this module runs its own
+receive thread on a plain TCP socket and uses ``pyigtl`` only to parse the messages; every
+message is queued, none is dropped.
+
+Status encoding (as sent by PLUS, header version 2 with metadata):
+
+* ``TransformStatus`` metadata: ``OK``, ``MISSING``, ``OUT_OF_VIEW``, ``OUT_OF_VOLUME``,
+  ``INVALID``, ``REQ_TIMEOUT``, ``PATH_NOT_FOUND``, ``SWITCH1_IS_ON`` .. ``SWITCH3_IS_ON``,
+  ``UNKNOWN`` (case-insensitive);
+* ``TransformValid`` metadata: ``1`` / ``0`` (PLUS writes a C++ bool through the integer
+  overload); ``true`` / ``false`` are also accepted;
+* a message without metadata (header version 1) is taken as valid, as PLUS itself does.
+
+A TRANSFORM message has no status-code field of its own (status codes live in separate
+OpenIGTLink STATUS messages, which are ignored here). A matrix with NaN or inf is invalid.
+
+Frames and units: the matrix is ``em_T_tip`` (sensor in the field generator's / reference
+frame) in mm, as streamed; it is widened from the wire's float32 to float64.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import struct
+import threading
+import time
+from collections import deque
+
+import numpy as np
+import pyigtl
+from numpy.typing import ArrayLike, NDArray
+from pyigtl.messages import CRC64, MessageBase
+
+from app.devices.base import DeviceError, TrackerSample, TrackerStatus
+
+__all__ = ["IgtlTracker", "IgtlTransformSender", "status_from_metadata"]
+
+logger = logging.getLogger(__name__)
+
+_HEADER_SIZE = MessageBase.IGTL_HEADER_SIZE  # 58 bytes
+_MAX_BODY_BYTES = 256 * 1024 * 1024  # anything larger means the stream is out of sync
+_POLL_S = 0.1  # socket timeout: how quickly the threads notice a stop request
+_DEVICE_NAME_BYTES = 20  # the header's device-name field
+
+# PLUS ToolStatus strings -> TrackerStatus (anything not listed -> INVALID).
+_PLUS_STATUS = {
+    "OK": TrackerStatus.OK,
+    "MISSING": TrackerStatus.MISSING,
+    "REQ_TIMEOUT": TrackerStatus.MISSING,
+    "OUT_OF_VIEW": TrackerStatus.OUT_OF_VIEW,
+    "OUT_OF_VOLUME": TrackerStatus.OUT_OF_VIEW,
+    "INVALID": TrackerStatus.INVALID,
+    "PATH_NOT_FOUND": TrackerStatus.INVALID,
+    "UNKNOWN": TrackerStatus.INVALID,
+}
+_FALSE_STRINGS = {"0", "false", "no", "off", "\x00"}
+
+
+class _ConnectionLost(Exception):
+    """The peer closed the connection or the socket failed (internal)."""
+
+
+def status_from_metadata(metadata: dict[str, str]) -> str:
+    """The :class:`TrackerStatus` that a TRANSFORM message's metadata announces.
+
+    Parameters
+    ----------
+    metadata : dict of str to str
+        The message's header-v2 metadata (empty for header version 1).
+
+    Returns
+    -------
+    str
+        ``TrackerStatus.OK`` when neither ``TransformStatus`` nor ``TransformValid`` says
+        otherwise; ``OUT_OF_VIEW`` for ``OUT_OF_VIEW`` / ``OUT_OF_VOLUME``; ``MISSING`` for
+        ``MISSING`` / ``REQ_TIMEOUT``; ``INVALID`` for every other non-OK status, and for
+        ``TransformValid`` false with an OK or absent ``TransformStatus``.
+    """
+    status = TrackerStatus.OK
+    raw_status = metadata.get("TransformStatus")
+    if raw_status is not None:
+        key = raw_status.strip().upper()
+        status = _PLUS_STATUS.get(key, TrackerStatus.INVALID)
+        if key not in _PLUS_STATUS:
+            logger.debug("TransformStatus %r taken as invalid", raw_status)
+    raw_valid = metadata.get("TransformValid")
+    if (raw_valid is not None and raw_valid.strip().lower() in _FALSE_STRINGS
+            and status == TrackerStatus.OK):
+        status = TrackerStatus.INVALID
+    return status
+
+
+def _recv_exact(sock: socket.socket, n: int, stop: threading.Event) -> bytes | None:
+    """Read exactly ``n`` bytes; None if ``stop`` was set; raises _ConnectionLost on EOF/error."""
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        if stop.is_set():
+            return None
+        try:
+            k = sock.recv_into(view[got:], n - got)
+        except TimeoutError:
+            continue
+        except OSError as exc:
+            raise _ConnectionLost(f"socket error: {exc}") from exc
+        if k == 0:
+            raise _ConnectionLost("the server closed the connection")
+        got += k
+    return bytes(buf)
+
+
+class IgtlTracker:
+    """EM tracker fed by OpenIGTLink TRANSFORM messages (satisfies :class:`Tracker`).
+
+    Parameters
+    ----------
+    host, port : str, int
+        The OpenIGTLink server (PlusServer's default port is 18944).
+    device_name : str
+        The TRANSFORM device name to follow (PLUS names it ``<From>To<To>``, e.g.
+        ``ToolToReference``). Names longer than 20 characters match PLUS's truncated header
+        name together with its ``IGTL_DEVICE_NAME`` metadata.
+    connect_timeout_s : float
+        How long :meth:`start` waits for the TCP connection.
+
+    Notes
+    -----
+    ``t_s`` is the message's own timestamp (seconds; PLUS and Slicer send UTC seconds since
+    1970 from the source's clock) when the message carries one, else ``time.monotonic()`` at
+    reception. A stream mixes the two only if its sender sends zero timestamps for some
+    messages, which no known sender does.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 18944,
+                 device_name: str = "ToolToReference", *, connect_timeout_s: float = 5.0
+                 ) -> None:
+        if not device_name:
+            raise ValueError("device_name must not be empty")
+        if not connect_timeout_s > 0:
+            raise ValueError(f"connect_timeout_s must be > 0, got {connect_timeout_s}")
+        self.host = host
+        self.port = int(port)
+        self.device_name = device_name
+        self.connect_timeout_s = float(connect_timeout_s)
+        self._header_name = device_name.encode("utf8")[:_DEVICE_NAME_BYTES].decode(
+            "utf8", errors="ignore")
+        self._lock = threading.Lock()
+        self._samples: deque[TrackerSample] = deque()
+        self._error: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sock: socket.socket | None = None
+        self._closed = False
+        self._n_received = 0
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> None:
+        """Connect and start receiving.
+
+        Raises
+        ------
+        DeviceError
+            If the tracker is closed, or the server cannot be reached within
+            ``connect_timeout_s``.
+        """
+        if self._closed:
+            raise DeviceError("IgtlTracker is closed")
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._join_thread()
+        where = f"{self.host}:{self.port}"
+        try:
+            sock = socket.create_connection((self.host, self.port),
+                                            timeout=self.connect_timeout_s)
+        except TimeoutError as exc:
+            raise DeviceError(f"OpenIGTLink server {where} did not answer within "
+                              f"{self.connect_timeout_s:g} s") from exc
+        except OSError as exc:
+            raise DeviceError(f"cannot connect to OpenIGTLink server {where}: {exc}") from exc
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(_POLL_S)
+        with self._lock:
+            self._error = None
+        self._stop.clear()
+        self._sock = sock
+        self._thread = threading.Thread(target=self._receive_loop, args=(sock,),
+                                        name=f"spreg-igtl-rx-{self.device_name}", daemon=True)
+        self._thread.start()
+        logger.info("IgtlTracker connected to %s, following %r", where, self.device_name)
+
+    def read(self) -> list[TrackerSample]:
+        """Every sample received since the last call, oldest first.
+
+        Returns
+        -------
+        list of TrackerSample
+            Possibly empty. Samples buffered before a connection loss are returned first;
+            the call after that raises.
+
+        Raises
+        ------
+        DeviceError
+            When the connection was lost (and nothing is left in the buffer), or the
+            tracker is not started.
+        """
+        with self._lock:
+            samples = list(self._samples)
+            self._samples.clear()
+            error = self._error
+        if samples:
+            return samples
+        if error is not None:
+            raise DeviceError(error)
+        if self._thread is None or self._closed:
+            raise DeviceError("IgtlTracker is not started")
+        return []
+
+    def stop(self) -> None:
+        """Stop receiving and close the connection (samples not yet read are kept)."""
+        self._join_thread()
+
+    def close(self) -> None:
+        """Stop and release everything; the tracker cannot be restarted."""
+        self._join_thread()
+        self._closed = True
+        with self._lock:
+            self._samples.clear()
+
+    @property
+    def is_connected(self) -> bool:
+        """True while the receive thread runs on a live connection."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def n_received(self) -> int:
+        """TRANSFORM messages for ``device_name`` received since construction."""
+        return self._n_received
+
+    def __enter__(self) -> IgtlTracker:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+    def _join_thread(self) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=5.0)
+            if thread.is_alive():  # pragma: no cover - recv is bounded by _POLL_S
+                logger.warning("IgtlTracker receive thread did not stop")
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            sock.close()
+
+    def _receive_loop(self, sock: socket.socket) -> None:
+        where = f"{self.host}:{self.port}"
+        try:
+            while not self._stop.is_set():
+                header = _recv_exact(sock, _HEADER_SIZE, self._stop)
+                if header is None:
+                    break
+                t_rx = time.monotonic()
+                fields = MessageBase.parse_header(header)
+                crc = struct.unpack(">Q", header[50:58])[0]
+                body_size = int(fields["body_size"])
+                if body_size > _MAX_BODY_BYTES:
+                    raise _ConnectionLost(f"implausible message body size {body_size} "
+                                          "(stream out of sync)")
+                body = _recv_exact(sock, body_size, self._stop)
+                if body is None:
+                    break
+                if fields["message_type"] != "TRANSFORM":
+                    continue
+                sample = self._to_sample(fields, body, crc, t_rx)
+                if sample is None:
+                    continue
+                with self._lock:
+                    self._samples.append(sample)
+                    self._n_received += 1
+        except _ConnectionLost as exc:
+            msg = f"OpenIGTLink connection to {where} lost: {exc}"
+            logger.error(msg)
+            with self._lock:
+                self._error = msg
+        except Exception as exc:  # a parsing bug must not die silently
+            msg = f"OpenIGTLink receive from {where} failed: {exc!r}"
+            logger.exception(msg)
+            with self._lock:
+                self._error = msg
+        finally:
+            sock.close()
+
+    def _to_sample(self, fields: dict, body: bytes, crc: int,
+                   t_rx: float) -> TrackerSample | None:
+        """A sample for our device name, or None for other devices."""
+        name = fields["device_name"]
+        if name not in (self.device_name, self._header_name):
+            return None
+        timestamp = float(fields["timestamp"])
+        t_s = timestamp if timestamp > 0.0 else t_rx
+        if CRC64(body) != crc:
+            logger.warning("TRANSFORM %r: CRC mismatch, sample marked invalid", name)
+            return TrackerSample(t_s=t_s, em_T_tip=None, valid=False,
+                                 status=TrackerStatus.INVALID)
+        msg = pyigtl.TransformMessage()
+        try:
+            msg.unpack(fields, body)
+        except Exception as exc:
+            logger.warning("TRANSFORM %r: cannot unpack (%r), sample marked invalid", name, exc)
+            return TrackerSample(t_s=t_s, em_T_tip=None, valid=False,
+                                 status=TrackerStatus.INVALID)
+        metadata = {str(k): str(v) for k, v in msg.metadata.items()}
+        if name != self.device_name:
+            # truncated header name: PLUS puts the full name in IGTL_DEVICE_NAME
+            if metadata.get("IGTL_DEVICE_NAME", name) != self.device_name:
+                return None
+        status = status_from_metadata(metadata)
+        matrix = np.asarray(msg.matrix, dtype=np.float64)
+        if status == TrackerStatus.OK and not np.all(np.isfinite(matrix)):
+            status = TrackerStatus.INVALID
+        if status != TrackerStatus.OK:
+            return TrackerSample(t_s=t_s, em_T_tip=None, valid=False, status=status)
+        return TrackerSample(t_s=t_s, em_T_tip=matrix, valid=True, status=TrackerStatus.OK)
+
+
+class IgtlTransformSender:
+    """Pushes a 4x4 transform as OpenIGTLink TRANSFORM messages (e.g. ``CT_T_EM`` to Slicer).
+
+    Parameters
+    ----------
+    host, port : str, int
+        As a client (default): the server to connect to (Slicer's OpenIGTLinkIF server,
+        port 18944 by default). As a server: the address to listen on (``port=0`` picks a
+        free port, see :attr:`port`).
+    device_name : str
+        TRANSFORM device name (at most 20 bytes).
+    as_server : bool
+        Listen and send to every client that connects (a new client first gets the last
+        transform sent), instead of connecting to a server.
+
+    Notes
+    -----
+    Messages are header version 1 (no metadata), which every OpenIGTLink receiver accepts.
+    The matrix goes on the wire as float32, in the caller's units (mm).
+    """
+
+    def __init__(self, host: str, port: int, device_name: str = "CTToEM", *,
+                 as_server: bool = False, connect_timeout_s: float = 5.0) -> None:
+        if not device_name or len(device_name.encode("utf8")) > _DEVICE_NAME_BYTES:
+            raise ValueError(f"device_name must have 1..20 bytes, got {device_name!r}")
+        self.host = host
+        self.device_name = device_name
+        self.as_server = as_server
+        self._lock = threading.Lock()
+        self._clients: list[socket.socket] = []
+        self._last: bytes | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._listener: socket.socket | None = None
+        self._closed = False
+        where = f"{host}:{port}"
+        if as_server:
+            listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                listener.bind((host, int(port)))
+                listener.listen(4)
+            except OSError as exc:
+                listener.close()
+                raise DeviceError(f"cannot listen for OpenIGTLink clients on {where}: "
+                                  f"{exc}") from exc
+            listener.settimeout(_POLL_S)
+            self._listener = listener
+            self.port = int(listener.getsockname()[1])
+            self._thread = threading.Thread(target=self._accept_loop,
+                                            name=f"spreg-igtl-tx-{device_name}", daemon=True)
+            self._thread.start()
+            logger.info("IgtlTransformSender listening on %s:%d", host, self.port)
+        else:
+            self.port = int(port)
+            try:
+                sock = socket.create_connection((host, self.port), timeout=connect_timeout_s)
+            except OSError as exc:
+                raise DeviceError(f"cannot connect to OpenIGTLink server {where}: "
+                                  f"{exc}") from exc
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._clients.append(sock)
+            logger.info("IgtlTransformSender connected to %s", where)
+
+    @property
+    def n_clients(self) -> int:
+        """Connected peers (at most 1 as a client)."""
+        with self._lock:
+            return len(self._clients)
+
+    def send(self, matrix_4x4: ArrayLike, timestamp: float | None = None) -> None:
+        """Send one transform.
+
+        Parameters
+        ----------
+        matrix_4x4 : (4, 4) array_like
+            Finite homogeneous transform ``a_T_b`` (mm); the last row is not sent.
+        timestamp : float, optional
+            Message timestamp (seconds since 1970, the OpenIGTLink convention); now if None.
+
+        Raises
+        ------
+        ValueError
+            If the matrix is not a finite 4x4.
+        DeviceError
+            If closed, or (as a client) the connection is lost.
+        """
+        m: NDArray[np.float64] = np.asarray(matrix_4x4, dtype=np.float64)
+        if m.shape != (4, 4):
+            raise ValueError(f"transform must be 4x4, got shape {m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise ValueError("transform must be finite (no NaN/inf)")
+        if self._closed:
+            raise DeviceError("IgtlTransformSender is closed")
+        if timestamp is not None and not (np.isfinite(timestamp) and timestamp >= 0):
+            raise ValueError(f"timestamp must be finite and >= 0, got {timestamp}")
+        msg = pyigtl.TransformMessage(m, timestamp=timestamp, device_name=self.device_name)
+        data = msg.pack()
+        with self._lock:  # one lock for all writes: messages never interleave on a socket
+            self._last = data
+            failed = [c for c in self._clients if not self._sendall(c, data)]
+            self._clients = [c for c in self._clients if c not in failed]
+        for c in failed:
+            c.close()
+        if failed and not self.as_server:
+            raise DeviceError(f"OpenIGTLink connection to {self.host}:{self.port} lost")
+
+    def close(self) -> None:
+        """Stop listening and close every connection."""
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
+        with self._lock:
+            clients, self._clients = self._clients, []
+        for c in clients:
+            c.close()
+
+    def __enter__(self) -> IgtlTransformSender:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @staticmethod
+    def _sendall(sock: socket.socket, data: bytes) -> bool:
+        try:
+            sock.sendall(data)
+        except OSError as exc:
+            logger.warning("OpenIGTLink send failed, dropping peer: %s", exc)
+            return False
+        return True
+
+    def _accept_loop(self) -> None:
+        listener = self._listener
+        if listener is None:  # pragma: no cover
+            return
+        while not self._stop.is_set():
+            try:
+                conn, addr = listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            conn.settimeout(5.0)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            logger.info("OpenIGTLink client %s:%d connected", *addr[:2])
+            with self._lock:
+                ok = self._last is None or self._sendall(conn, self._last)
+                if ok:
+                    self._clients.append(conn)
+            if not ok:
+                conn.close()

@@ -1,0 +1,215 @@
+"""The simulated world: one fixed-step clock driving the patient, robot, tracker and camera.
+
+``SimWorld.step()`` advances by ``dt_s`` (default 10 ms); the tracker samples at its rate and the
+camera renders at its rate on that clock, so the same code runs as fast as possible (benchmarks,
+``spreg traverse``) or paced in real time by the caller (the UI). Two doors lead out:
+
+- :meth:`SimWorld.devices` gives what the traversal may use: a camera, a tracker and a robot,
+  behind the protocols of :mod:`app.devices.base`, which expose no hidden truth;
+- :meth:`SimWorld.ground_truth` gives metrics the truth (``em_T_ct``, the true tip path).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.devices.base import (
+    CameraFrame,
+    DeviceError,
+    RobotCommand,
+    RobotLimits,
+    RobotState,
+    TrackerSample,
+)
+from app.devices.sim.anatomy import Anatomy
+from app.devices.sim.camera import CameraAppearance, SimCameraCore
+from app.devices.sim.patient import BreathingConfig, SimPatient
+from app.devices.sim.robot import RobotModel, SimRobotCore
+from app.devices.sim.tracker import EmNoiseConfig, SimEmTrackerCore
+from app.pipeline.phantom import PhantomTruth
+from app.pipeline.render import CameraModel
+
+__all__ = ["GroundTruth", "SimConfig", "SimDevices", "SimWorld", "anatomy_from_phantom"]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    dt_s: float = 0.01
+    max_translation_mm: float = 100.0
+    em: EmNoiseConfig = field(default_factory=EmNoiseConfig)
+    breathing: BreathingConfig = field(default_factory=BreathingConfig)
+    # 224 x 224: the size the perception network takes; rendering more pixels buys nothing
+    camera: CameraModel = field(default_factory=lambda: CameraModel(224, 224))
+    camera_rate_hz: float = 30.0
+    appearance: CameraAppearance = field(default_factory=CameraAppearance)
+    with_camera: bool = True
+    limits: RobotLimits = field(default_factory=RobotLimits)
+    robot: RobotModel = field(default_factory=RobotModel)
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """The simulator's hidden truth, for metrics only."""
+
+    em_T_ct: NDArray[np.float64]
+    tip_T_cam: NDArray[np.float64]
+    tip_times_s: NDArray[np.float64]
+    tip_path_ct: NDArray[np.float64]  # (N, 3) true tip positions in the anatomy's frame
+
+
+def anatomy_from_phantom(truth: PhantomTruth, mesh_step_mm: float = 0.6) -> Anatomy:
+    """The exact anatomy of a phantom: its round cones and a fine lumen mesh."""
+    return Anatomy(truth.lumen_mesh(step_mm=mesh_step_mm), truth.tree, truth.lumen)
+
+
+class SimWorld:
+    """See the module docstring."""
+
+    def __init__(self, anatomy: Anatomy, config: SimConfig | None = None) -> None:
+        self.config = cfg = config or SimConfig()
+        rng = np.random.default_rng(cfg.seed)
+        self._patient = SimPatient(anatomy, rng, max_translation_mm=cfg.max_translation_mm,
+                                   breathing=cfg.breathing)
+        self._robot = SimRobotCore(anatomy, limits=cfg.limits, model=cfg.robot)
+        self._tracker = SimEmTrackerCore(rng, cfg.em)
+        self._camera = (SimCameraCore(anatomy.mesh.vertices, anatomy.mesh.faces, rng,
+                                      camera=cfg.camera, appearance=cfg.appearance)
+                        if cfg.with_camera else None)
+        self._tip_T_cam = np.eye(4)
+        self._lock = threading.Lock()
+        self._t = 0.0
+        self._step_count = 0
+        self._next_em = 0.0
+        self._next_cam = 0.0
+        self._em_buffer: deque[TrackerSample] = deque(maxlen=100_000)
+        self._frames: deque[CameraFrame] = deque(maxlen=4)
+        self._frame_index = 0
+        self._times = [0.0]
+        self._path = [self._robot.tip_position_ct]
+        self._last_tip = self._robot.tip_position_ct
+
+    @property
+    def t_s(self) -> float:
+        return self._t
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` fixed steps."""
+        cfg = self.config
+        for _ in range(n):
+            with self._lock:
+                self._robot.step(cfg.dt_s)
+                self._step_count += 1
+                self._t = self._step_count * cfg.dt_s
+                tip = self._robot.tip_position_ct
+                self._times.append(self._t)
+                self._path.append(tip)
+                if self._t + 1e-9 >= self._next_em:
+                    self._em_buffer.append(self._tracker.sample(self._t, self._em_T_tip_true()))
+                    self._next_em += 1.0 / cfg.em.rate_hz
+                if self._camera is not None and self._t + 1e-9 >= self._next_cam:
+                    speed = float(np.linalg.norm(tip - self._last_tip)) * cfg.camera_rate_hz
+                    self._last_tip = tip
+                    ct_T_cam = self._robot.tip_pose_ct() @ self._tip_T_cam
+                    img = self._camera.render(ct_T_cam, self._t, speed)
+                    self._frames.append(CameraFrame(self._t, img, self._frame_index))
+                    self._frame_index += 1
+                    self._next_cam += 1.0 / cfg.camera_rate_hz
+
+    def run_for(self, seconds: float) -> None:
+        self.step(int(round(seconds / self.config.dt_s)))
+
+    def _em_T_tip_true(self) -> NDArray[np.float64]:
+        ct_T_tip = self._robot.tip_pose_ct()
+        ct_T_tip[:3, 3] += self._patient.displacement_ct(ct_T_tip[:3, 3][None], self._t)[0]
+        return self._patient._em_T_ct @ ct_T_tip
+
+    # --- the two doors ---------------------------------------------------------------------------
+    def devices(self) -> SimDevices:
+        return SimDevices(_SimCamera(self), _SimTracker(self), _SimRobot(self))
+
+    def ground_truth(self) -> GroundTruth:
+        with self._lock:
+            return GroundTruth(self._patient._em_T_ct.copy(), self._tip_T_cam.copy(),
+                               np.array(self._times), np.array(self._path))
+
+
+@dataclass(frozen=True)
+class SimDevices:
+    camera: _SimCamera
+    tracker: _SimTracker
+    robot: _SimRobot
+
+
+class _SimCamera:
+    """The simulated camera as the traversal sees it: frames only."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.__world = world
+        self.__last = -1
+
+    def start(self) -> None:
+        if self.__world._camera is None:
+            raise DeviceError("this simulation runs without a camera")
+
+    def read(self, timeout_s: float = 1.0) -> CameraFrame | None:
+        """The newest frame not read yet (older unread ones are dropped, as a grabber does)."""
+        frames = self.__world._frames
+        if not frames or frames[-1].index == self.__last:
+            return None
+        self.__last = frames[-1].index
+        return frames[-1]
+
+    def stop(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class _SimTracker:
+    """The simulated EM tracker as the traversal sees it: samples in ``em`` only."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.__world = world
+
+    def start(self) -> None: ...
+
+    def read(self) -> list[TrackerSample]:
+        buf = self.__world._em_buffer
+        with self.__world._lock:
+            out = list(buf)
+            buf.clear()
+        return out
+
+    def stop(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class _SimRobot:
+    """The simulated robot as the traversal sees it: commands and its own state."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.__world = world
+        self.limits = world._robot.limits
+
+    def start(self) -> None: ...
+
+    def command(self, cmd: RobotCommand) -> None:
+        self.__world._robot.set_command(cmd)
+
+    def state(self) -> RobotState:
+        return self.__world._robot.state(self.__world.t_s)
+
+    def stop(self) -> None:
+        self.__world._robot.emergency_stop()
+
+    def resume(self) -> None:
+        self.__world._robot.resume()
+
+    def close(self) -> None:
+        self.__world._robot.emergency_stop()
