@@ -2,7 +2,8 @@
 
 Subcommands available now: ``demo`` (the web page on the embedded phantom), ``phantom``
 (write a synthetic chest CT with its ground truth), ``plan`` (segmentation, centerline tree,
-surfaces) and ``info`` (load a CT and describe it).
+surfaces), ``sim`` (a picture of the simulator's camera beside the virtual bronchoscopy) and
+``info`` (load a CT and describe it).
 """
 
 from __future__ import annotations
@@ -110,6 +111,35 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    import numpy as np
+    from PIL import Image
+
+    from app.devices.base import RobotCommand
+    from app.devices.sim.world import SimConfig, SimWorld, anatomy_from_phantom
+    from app.pipeline.phantom import build_phantom
+    from app.pipeline.render import EndoscopeRenderer, label_faces_by_branch
+
+    phantom = build_phantom(_phantom_config(args))
+    anatomy = anatomy_from_phantom(phantom.truth)
+    world = SimWorld(anatomy, SimConfig(seed=args.sim_seed))
+    dev = world.devices()
+    dev.robot.command(RobotCommand(insertion_velocity_mm_s=8.0))
+    world.run_for(args.seconds)
+    frame = dev.camera.read()
+    ct_T_cam = world._robot.tip_pose_ct() @ world.ground_truth().tip_T_cam
+    mesh = anatomy.mesh
+    renderer = EndoscopeRenderer(mesh.vertices, mesh.faces, camera=world.config.camera,
+                                 face_branch_ids=label_faces_by_branch(mesh.vertices, mesh.faces,
+                                                                       anatomy.tree))
+    virtual = renderer.render(ct_T_cam).rgb
+    gap = np.full((virtual.shape[0], 8, 3), 255, dtype=np.uint8)
+    Image.fromarray(np.concatenate([virtual, gap, frame.image], axis=1)).save(args.png)
+    print(f"wrote {args.png}: virtual bronchoscopy (left) and simulated camera (right) at "
+          f"{world.t_s:.1f} s, {dev.robot.state().insertion_mm:.0f} mm inserted")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from app.ui.preview_app import run_preview
 
@@ -160,6 +190,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace PLAN_DIR if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("sim", help="run the simulator a few seconds and save a picture",
+                       description="Drive the simulated scope down the phantom's trachea and save "
+                                   "the virtual bronchoscopy and the simulated camera frame at the "
+                                   "same pose, side by side.")
+    _add_phantom_options(p)
+    p.add_argument("--sim-seed", type=int, default=0,
+                   help="session seed: hidden patient placement, breathing, noise")
+    p.add_argument("--seconds", type=float, default=6.0, help="how long to drive (s)")
+    p.add_argument("--png", required=True, type=Path, help="picture to write")
+    p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("info", help="load a CT and describe it",
                        description="Load a DICOM folder or .zip, NIfTI, NRRD or MHA, exactly as "

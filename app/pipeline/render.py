@@ -74,7 +74,7 @@ class Shading:
     ambient: float = 0.04
     diffuse: float = 1.0
     specular: float = 0.25
-    shininess: float = 30.0
+    shininess: float = 32.0  # rounded to a power of two
     light_mm: float = 25.0  # the falloff is 1 / (1 + (d / light_mm)^2)
     exposure: float = 1.5
 
@@ -133,6 +133,8 @@ class EndoscopeRenderer:
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
         self._dirs_cam = self.camera.ray_directions().reshape(-1, 3).astype(np.float32)
+        self._rays = np.empty((len(self._dirs_cam), 6), dtype=np.float32)  # reused per frame
+        self._n_faces = len(f)
         if face_branch_ids is None:
             self._face_ids = np.full(len(f) + 1, -1, dtype=np.int32)
         else:
@@ -144,31 +146,33 @@ class EndoscopeRenderer:
     def cast(self, ct_T_cam: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """(distance_mm (N,), face index (N,) with -1 for a miss, normals_ct (N, 3), dirs_ct)."""
         m = check_transform(ct_T_cam, "ct_T_cam")
-        dirs = self._dirs_cam @ m[:3, :3].T.astype(np.float32)
-        origin = np.broadcast_to(m[:3, 3].astype(np.float32), dirs.shape)
-        rays = o3d.core.Tensor(np.ascontiguousarray(np.concatenate([origin, dirs], axis=1)))
-        hit = self._scene.cast_rays(rays, nthreads=_THREADS)
+        rays = self._rays
+        rays[:, :3] = m[:3, 3]
+        np.matmul(self._dirs_cam, m[:3, :3].T.astype(np.float32), out=rays[:, 3:])
+        hit = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_THREADS)
         dist = hit["t_hit"].numpy()
         prim = hit["primitive_ids"].numpy().astype(np.int64)
-        prim[~np.isfinite(dist)] = -1
-        return dist, prim, hit["primitive_normals"].numpy(), dirs
+        prim[prim >= self._n_faces] = -1  # INVALID_ID where nothing is hit
+        return dist, prim, hit["primitive_normals"].numpy(), rays[:, 3:].copy()
 
     def render(self, ct_T_cam: NDArray) -> RenderResult:
         """Render the view from pose ``ct_T_cam`` (4x4, LPS mm)."""
         cam = self.camera
         sh = self.shading
-        dist, prim, normals, dirs = self.cast(ct_T_cam)
+        dist, prim, normals, dirs = self.cast(ct_T_cam)  # dist is inf where nothing is hit
         hit = prim >= 0
         cos_i = np.abs(np.einsum("ij,ij->i", normals, dirs))  # light at the eye: L = -ray
-        d = np.where(hit, dist, np.inf)
-        falloff = 1.0 / (1.0 + (d / sh.light_mm) ** 2)
-        spec = cos_i ** sh.shininess  # Blinn-Phong half vector = view direction here
-        colour = np.asarray(sh.colour, dtype=np.float32)
-        lit = (sh.ambient + sh.diffuse * cos_i * falloff)[:, None] * colour
-        lit += (sh.specular * spec * falloff)[:, None]
-        rgb = np.clip(lit * sh.exposure, 0.0, 1.0)
-        rgb[~hit] = 0.0
-        depth = np.where(hit, dist * self._dirs_cam[:, 2], np.inf).astype(np.float32)
+        q = dist * np.float32(1.0 / sh.light_mm)
+        falloff = 1.0 / (1.0 + q * q)  # 0 for misses
+        spec = cos_i  # Blinn-Phong: the half vector is the view direction here
+        for _ in range(max(int(round(math.log2(max(sh.shininess, 1.0)))), 0)):
+            spec = spec * spec  # cos^(2^k)
+        spec = spec * falloff
+        colour = np.asarray(sh.colour, dtype=np.float32) * np.float32(sh.exposure)
+        rgb = ((sh.ambient * hit + sh.diffuse * cos_i * falloff)[:, None] * colour
+               + (sh.specular * sh.exposure * spec)[:, None])
+        np.clip(rgb, 0.0, 1.0, out=rgb)
+        depth = dist * self._dirs_cam[:, 2]
         ids = self._face_ids[prim]
         shape = (cam.height, cam.width)
         return RenderResult((rgb.reshape(*shape, 3) * 255).astype(np.uint8),

@@ -14,7 +14,7 @@ import trimesh
 from numpy.typing import NDArray
 
 from app.pipeline.airway_tree import AirwayTree
-from app.pipeline.sdf import RoundCone, round_cone_sdf
+from app.pipeline.sdf import RoundCone
 
 __all__ = ["Anatomy"]
 
@@ -33,11 +33,11 @@ class Anatomy:
                             o3d.core.Tensor(np.asarray(self.mesh.faces, dtype=np.uint32)))
         object.__setattr__(self, "_scene", scene)
         if self.cones:
-            a = np.array([c.a for c in self.cones])
-            b = np.array([c.b for c in self.cones])
-            object.__setattr__(self, "_cone_boxes", (np.minimum(a, b), np.maximum(a, b),
-                                                     np.array([max(c.r_a, c.r_b)
-                                                               for c in self.cones])))
+            a = np.array([c.a for c in self.cones], dtype=np.float64)
+            b = np.array([c.b for c in self.cones], dtype=np.float64)
+            r1 = np.array([c.r_a for c in self.cones], dtype=np.float64)
+            r2 = np.array([c.r_b for c in self.cones], dtype=np.float64)
+            object.__setattr__(self, "_cone_arrays", (a, b, r1, r2))
 
     def sdf(self, points_ct: NDArray) -> NDArray[np.float64]:
         """Signed distance (mm, negative inside the lumen) at (N, 3) points."""
@@ -45,17 +45,9 @@ class Anatomy:
         if not self.cones:
             t = o3d.core.Tensor(p.astype(np.float32))
             return self._scene.compute_signed_distance(t).numpy().astype(np.float64)
-        lo, hi, r = self._cone_boxes
-        out = np.full(len(p), np.inf)
-        margin = 20.0
-        for i, c in enumerate(self.cones):
-            near = np.all((p >= lo[i] - r[i] - margin) & (p <= hi[i] + r[i] + margin), axis=1)
-            if near.any():
-                out[near] = np.minimum(out[near], round_cone_sdf(p[near], c))
-        if np.any(np.isinf(out)):  # far from every cone: use the mesh
-            far = np.isinf(out)
-            t = o3d.core.Tensor(p[far].astype(np.float32))
-            out[far] = self._scene.compute_signed_distance(t).numpy()
+        out = np.empty(len(p))
+        for start in range(0, len(p), 2048):  # all cones at once, points in chunks
+            out[start:start + 2048] = _cones_sdf(p[start:start + 2048], *self._cone_arrays)
         return out
 
     def gradient(self, points_ct: NDArray, h_mm: float = 0.05) -> NDArray[np.float64]:
@@ -68,3 +60,36 @@ class Anatomy:
             g[:, a] = (self.sdf(p + e) - self.sdf(p - e)) / (2 * h_mm)
         n = np.linalg.norm(g, axis=1, keepdims=True)
         return np.divide(g, n, out=np.zeros_like(g), where=n > 0)
+
+
+def _cones_sdf(p: NDArray, a: NDArray, b: NDArray, r1: NDArray, r2: NDArray) -> NDArray:
+    """min over cones of the exact round-cone distance, for (N, 3) points and C cones.
+
+    The same closed form as :func:`app.pipeline.sdf.round_cone_sdf`, broadcast over (N, C);
+    cones whose end spheres contain each other reduce to the larger sphere.
+    """
+    ba = b - a  # (C, 3)
+    l2 = np.einsum("ij,ij->i", ba, ba)  # (C,)
+    rr = r1 - r2
+    a2 = l2 - rr * rr
+    il2 = 1.0 / np.maximum(l2, 1e-12)
+    pa = p[:, None, :] - a[None]  # (N, C, 3)
+    y = np.einsum("ncj,cj->nc", pa, ba)
+    z = y - l2
+    xv = pa * l2[None, :, None] - y[..., None] * ba[None]
+    x2 = np.einsum("ncj,ncj->nc", xv, xv)
+    y2 = y * y * l2
+    z2 = z * z * l2
+    k = np.sign(rr) * rr * rr * x2
+    far_end = np.sign(z) * a2 * z2 > k
+    near_end = np.sign(y) * a2 * y2 < k
+    side = (np.sqrt(np.maximum(x2 * a2 * il2, 0.0)) + y * rr) * il2 - r1
+    d = np.where(far_end, np.sqrt(x2 + z2) * il2 - r2,
+                 np.where(near_end, np.sqrt(x2 + y2) * il2 - r1, side))
+    sphere = rr * rr >= l2  # one end sphere holds the other
+    if sphere.any():
+        big = np.where(r1 >= r2, 0, 1)
+        centre = np.where(big[:, None] == 0, a, b)
+        ds = np.linalg.norm(p[:, None, :] - centre[None], axis=2) - np.maximum(r1, r2)
+        d = np.where(sphere[None], ds, d)
+    return d.min(axis=1)

@@ -24,10 +24,10 @@ __all__ = ["CameraAppearance", "SimCameraCore"]
 @dataclass(frozen=True)
 class CameraAppearance:
     colour: tuple[float, float, float] = (0.93, 0.42, 0.36)
-    texture_contrast: float = 0.35
+    texture_contrast: float = 0.18
     specular: float = 0.9
     shininess: float = 128.0  # rounded to a power of two
-    light_mm: float = 18.0
+    light_mm: float = 30.0
     vignetting: float = 0.55
     distortion_k1: float = -0.18
     noise_sigma: float = 0.02
@@ -50,10 +50,10 @@ class SimCameraCore:
         self.appearance = appearance or CameraAppearance()
         self._renderer = EndoscopeRenderer(vertices_ct, faces, camera=self.camera)
         self._rng = rng
-        # texture: plane waves of 1.5-6 mm wavelength; vessels: thin bands of a slower pattern
+        # texture: plane waves of 0.8-2.5 mm wavelength; vessels: thin bands of a slower pattern
         dirs = rng.normal(size=(4, 3))
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        self._waves = (dirs * (2 * np.pi / rng.uniform(1.5, 6.0, (4, 1)))).astype(np.float32)
+        self._waves = (dirs * (2 * np.pi / rng.uniform(0.8, 2.5, (4, 1)))).astype(np.float32)
         self._phases = rng.uniform(0, 2 * np.pi, 4).astype(np.float32)
         vdirs = rng.normal(size=(3, 3))
         vdirs /= np.linalg.norm(vdirs, axis=1, keepdims=True)
@@ -93,7 +93,7 @@ class SimCameraCore:
             highlight *= highlight
         p = np.asarray(ct_T_cam, dtype=np.float32)[:3, 3] + d[:, None] * v
         tex = _texture(p, self._waves, self._phases)
-        vessel = np.abs(np.sin(p @ self._vessel_waves.T).sum(axis=1)) < 0.12
+        vessel = np.abs(np.sin(p @ self._vessel_waves.T).sum(axis=1)) < 0.07
         base = np.asarray(a.colour, dtype=np.float32) * (1 + a.texture_contrast * tex)[:, None]
         base[vessel] *= np.array([0.8, 0.5, 0.5], dtype=np.float32)
         gain = np.float32(2.0 * (1 + a.exposure_drift * math.sin(0.7 * t_s + self._gain_phase)))
