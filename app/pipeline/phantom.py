@@ -54,8 +54,11 @@ __all__ = [
     "write_phantom",
 ]
 
-#: Bump when the generated anatomy or image changes, so caches are rebuilt.
+#: The anatomy generator's version: part of the random seed, so a new version is a new patient.
 PHANTOM_VERSION = 2
+#: Bump when the written files may change without a new anatomy (e.g. rounding), so caches are
+#: rebuilt.
+_CACHE_REVISION = 2
 
 #: Named voxel sizes (mm, in-plane x, in-plane y, slice).
 SIZES: dict[str, tuple[float, float, float]] = {
@@ -112,7 +115,8 @@ class PhantomConfig:
 
     def key(self) -> str:
         """A short hash of the configuration and the generator version (cache key)."""
-        text = json.dumps({"v": PHANTOM_VERSION, **asdict(self)}, sort_keys=True)
+        text = json.dumps({"v": PHANTOM_VERSION, "rev": _CACHE_REVISION, **asdict(self)},
+                          sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -49,45 +49,63 @@ def round_cone_sdf(points: ArrayLike, cone: RoundCone) -> NDArray[np.float64]:
     """Exact signed distance (mm) from (..., 3) points to a round cone.
 
     The closed form follows the standard derivation: project on the axis, compare with the
-    cone's tangent angle, and fall back to the end spheres beyond it.
+    cone's tangent angle, and fall back to the end spheres beyond it. A cone one of whose end
+    spheres contains the other is that sphere.
 
     >>> c = RoundCone((0, 0, 0), (0, 0, 10), 2.0, 1.0)
     >>> round_cone_sdf(np.array([[0, 0, 0], [5, 0, 0], [0, 0, 13]]), c).round(6)
     array([-2.,  3.,  2.])
     """
     p = np.asarray(points, dtype=np.float64)
-    a = np.asarray(cone.a, dtype=np.float64)
-    b = np.asarray(cone.b, dtype=np.float64)
-    r1, r2 = float(cone.r_a), float(cone.r_b)
+    arrays = _cone_arrays([cone])
+    return _cones_distance(p.reshape(-1, 3), *arrays)[:, 0].reshape(p.shape[:-1])
+
+
+def _cone_arrays(cones: list[RoundCone]) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    a = np.array([c.a for c in cones], dtype=np.float64).reshape(-1, 3)
+    b = np.array([c.b for c in cones], dtype=np.float64).reshape(-1, 3)
+    r1 = np.array([c.r_a for c in cones], dtype=np.float64)
+    r2 = np.array([c.r_b for c in cones], dtype=np.float64)
+    return a, b, r1, r2
+
+
+def _cones_distance(p: NDArray, a: NDArray, b: NDArray, r1: NDArray, r2: NDArray) -> NDArray:
+    """(N, C) exact distances from N points to C round cones (see :func:`round_cone_sdf`)."""
     ba = b - a
-    l2 = float(ba @ ba)
+    l2 = np.einsum("ij,ij->i", ba, ba)
     rr = r1 - r2
-    if rr * rr >= l2:
-        # One end sphere holds the other (zero length included): the union is the larger one.
-        # The closed form below needs l2 > rr**2 (its sqrt argument is x2 * a2 * il2).
-        return np.linalg.norm(p - (a if r1 >= r2 else b), axis=-1) - max(r1, r2)
     a2 = l2 - rr * rr
-    il2 = 1.0 / l2
-    pa = p - a
-    y = pa @ ba
+    il2 = 1.0 / np.maximum(l2, 1e-300)
+    pa = p[:, None, :] - a[None]
+    y = np.einsum("ncj,cj->nc", pa, ba)
     z = y - l2
-    x_vec = pa * l2 - y[..., None] * ba
-    x2 = np.einsum("...i,...i->...", x_vec, x_vec)
+    xv = pa * l2[None, :, None] - y[..., None] * ba[None]
+    x2 = np.einsum("ncj,ncj->nc", xv, xv)
     y2 = y * y * l2
     z2 = z * z * l2
     k = np.sign(rr) * rr * rr * x2
     far_end = np.sign(z) * a2 * z2 > k
     near_end = np.sign(y) * a2 * y2 < k
-    side = (np.sqrt(x2 * a2 * il2) + y * rr) * il2 - r1
-    d_far = np.sqrt(x2 + z2) * il2 - r2
-    d_near = np.sqrt(x2 + y2) * il2 - r1
-    return np.where(far_end, d_far, np.where(near_end, d_near, side))
+    with np.errstate(invalid="ignore"):
+        side = (np.sqrt(np.maximum(x2 * a2 * il2, 0.0)) + y * rr) * il2 - r1
+    d = np.where(far_end, np.sqrt(x2 + z2) * il2 - r2,
+                 np.where(near_end, np.sqrt(x2 + y2) * il2 - r1, side))
+    sphere = rr * rr >= l2  # one end sphere holds the other (zero length included)
+    if sphere.any():
+        centre = np.where((r1 >= r2)[:, None], a, b)
+        ds = np.linalg.norm(p[:, None, :] - centre[None], axis=2) - np.maximum(r1, r2)
+        d = np.where(sphere[None], ds, d)
+    return d
 
 
-def union_sdf(points: ArrayLike, cones: list[RoundCone]) -> NDArray[np.float64]:
-    """Signed distance (mm) from (N, 3) points to the union of ``cones``."""
+def union_sdf(points: ArrayLike, cones: list[RoundCone], *, chunk: int = 2048
+              ) -> NDArray[np.float64]:
+    """Signed distance (mm) from (N, 3) points to the union of ``cones`` (all cones at once)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    out = np.full(len(p), np.inf)
-    for c in cones:
-        np.minimum(out, round_cone_sdf(p, c), out=out)
+    if not cones:
+        return np.full(len(p), np.inf)
+    arrays = _cone_arrays(list(cones))
+    out = np.empty(len(p))
+    for start in range(0, len(p), chunk):
+        out[start:start + chunk] = _cones_distance(p[start:start + chunk], *arrays).min(axis=1)
     return out
