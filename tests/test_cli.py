@@ -12,11 +12,11 @@ def test_help_lists_subcommands(capsys):
         main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    for name in ("demo", "phantom", "info"):
+    for name in ("demo", "phantom", "plan", "sim", "info"):
         assert name in out
 
 
-@pytest.mark.parametrize("command", ["demo", "phantom", "info"])
+@pytest.mark.parametrize("command", ["demo", "phantom", "plan", "sim", "info"])
 def test_each_subcommand_has_help(command, capsys):
     with pytest.raises(SystemExit) as e:
         main([command, "--help"])
@@ -52,3 +52,13 @@ def test_info_reports_load_errors(tmp_path, capsys):
     assert main(["info", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
     assert str(tmp_path / "empty") in err
+
+
+def test_sim_picture(tmp_path, capsys):
+    from PIL import Image
+
+    png = tmp_path / "sim.png"
+    assert main(["sim", "--spacing", "3", "3", "3", "--seconds", "1", "--png", str(png)]) == 0
+    img = Image.open(png)
+    assert img.size == (224 * 2 + 8, 224)  # virtual | gap | simulated camera
+    assert "virtual bronchoscopy" in capsys.readouterr().out
