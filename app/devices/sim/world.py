@@ -32,9 +32,17 @@ from app.devices.sim.patient import BreathingConfig, SimPatient
 from app.devices.sim.robot import RobotModel, SimRobotCore
 from app.devices.sim.tracker import EmNoiseConfig, SimEmTrackerCore
 from app.pipeline.phantom import PhantomTruth
+from app.pipeline.plan import Plan
 from app.pipeline.render import CameraModel
 
-__all__ = ["GroundTruth", "SimConfig", "SimDevices", "SimWorld", "anatomy_from_phantom"]
+__all__ = [
+    "GroundTruth",
+    "SimConfig",
+    "SimDevices",
+    "SimWorld",
+    "anatomy_from_phantom",
+    "anatomy_from_plan",
+]
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,13 @@ class GroundTruth:
 def anatomy_from_phantom(truth: PhantomTruth, mesh_step_mm: float = 0.6) -> Anatomy:
     """The exact anatomy of a phantom: its round cones and a fine lumen mesh."""
     return Anatomy(truth.lumen_mesh(step_mm=mesh_step_mm), truth.tree, truth.lumen)
+
+
+def anatomy_from_plan(plan: Plan) -> Anatomy:
+    """The anatomy of a real CT: its planned lumen surface and tree (distance from the mesh)."""
+    if not plan.lumen_mesh.is_watertight:
+        raise ValueError("the plan's lumen mesh is not closed: it cannot bound a simulated lumen")
+    return Anatomy(plan.lumen_mesh, plan.tree)
 
 
 class SimWorld:

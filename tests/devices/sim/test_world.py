@@ -196,3 +196,25 @@ def test_camera_frames_at_30_hz_differ_from_the_renderer(anatomy):
     corr = np.corrcoef(virtual.mean(axis=2).ravel(), real.mean(axis=2).ravel())[0, 1]
     assert 0.2 < corr < 0.95
     assert abs(real[..., 0].mean() / max(real[..., 1].mean(), 1) - 1) > 0.3  # redder mucosa
+
+
+def test_a_planned_surface_bounds_the_scope_too():
+    """For a real CT the simulated lumen is the planned surface (signed distance from the mesh)."""
+    from app.devices.sim.world import anatomy_from_plan
+    from app.pipeline.plan import make_plan
+
+    ph = build_phantom(PhantomConfig(seed=2, spacing_mm=(1.5, 1.5, 2.0)))
+    anatomy = anatomy_from_plan(make_plan(ph.ct))
+    assert not anatomy.cones
+    world = SimWorld(anatomy, SimConfig(with_camera=False))
+    dev = world.devices()
+    core = world._robot
+    start = anatomy.sdf(core.tip_position_ct[None])[0]
+    assert start < -core.model.tip_radius_mm  # starts inside the planned trachea
+    dev.robot.command(RobotCommand(10.0, 0.0, np.radians(80), 0.0))
+    worst = -np.inf
+    for _ in range(300):
+        world.step()
+        worst = max(worst, float(anatomy.sdf(core.tip_position_ct[None])[0])
+                    + core.model.tip_radius_mm)
+    assert worst <= 0.2 and dev.robot.state().insertion_mm > 5.0
