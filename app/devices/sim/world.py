@@ -2,7 +2,7 @@
 
 ``SimWorld.step()`` advances by ``dt_s`` (default 10 ms); the tracker samples at its rate and the
 camera renders at its rate on that clock, so the same code runs as fast as possible (benchmarks,
-``spreg traverse``) or paced in real time by the caller (the UI). Two doors lead out:
+``spreg traverse``) or paced in real time by :class:`RealTimeDriver` (the UI). Two doors lead out:
 
 - :meth:`SimWorld.devices` gives what the traversal may use: a camera, a tracker and a robot,
   behind the protocols of :mod:`app.devices.base`, which expose no hidden truth;
@@ -42,6 +42,7 @@ __all__ = [
     "SimWorld",
     "anatomy_from_phantom",
     "anatomy_from_plan",
+    "RealTimeDriver",
 ]
 
 
@@ -50,6 +51,7 @@ class SimConfig:
     seed: int = 0
     dt_s: float = 0.01
     max_translation_mm: float = 100.0
+    divergence_mm: float = 0.0
     em: EmNoiseConfig = field(default_factory=EmNoiseConfig)
     breathing: BreathingConfig = field(default_factory=BreathingConfig)
     # 224 x 224: the size the perception network takes; rendering more pixels buys nothing
@@ -90,7 +92,7 @@ class SimWorld:
         self.config = cfg = config or SimConfig()
         rng = np.random.default_rng(cfg.seed)
         self._patient = SimPatient(anatomy, rng, max_translation_mm=cfg.max_translation_mm,
-                                   breathing=cfg.breathing)
+                                   breathing=cfg.breathing, divergence_mm=cfg.divergence_mm)
         self._robot = SimRobotCore(anatomy, limits=cfg.limits, model=cfg.robot)
         self._tracker = SimEmTrackerCore(rng, cfg.em)
         self._camera = (SimCameraCore(anatomy.mesh.vertices, anatomy.mesh.faces, rng,
@@ -228,3 +230,60 @@ class _SimRobot:
 
     def close(self) -> None:
         self.__world._robot.emergency_stop()
+
+
+class RealTimeDriver:
+    """Steps a :class:`SimWorld` on a background thread so that its clock follows wall time.
+
+    ``speed`` 1 is real time (the UI); a driver that falls behind catches up by at most
+    ``max_catch_up_s`` at once and counts the time it dropped in :attr:`dropped_s`. ``clock`` and
+    ``sleep`` are injectable (tests).
+    """
+
+    def __init__(self, world: SimWorld, *, speed: float = 1.0, max_catch_up_s: float = 0.25,
+                 clock=None, sleep=None) -> None:
+        import time
+
+        if speed <= 0:
+            raise ValueError(f"speed must be positive, got {speed}")
+        self.world = world
+        self.speed = speed
+        self.max_catch_up_s = max_catch_up_s
+        self.dropped_s = 0.0
+        self._clock = clock or time.monotonic
+        self._sleep = sleep or time.sleep
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def tick(self, wall_start: float, sim_start: float) -> None:
+        """Step the world up to where the wall clock says it should be (one pacing round)."""
+        dt = self.world.config.dt_s
+        target = sim_start + (self._clock() - wall_start) * self.speed
+        behind = target - self.world.t_s
+        if behind > self.max_catch_up_s:
+            self.dropped_s += behind - self.max_catch_up_s
+            behind = self.max_catch_up_s
+        n = int(behind / dt + 1e-9)
+        if n > 0:
+            self.world.step(n)
+        else:
+            self._sleep(dt / self.speed / 2)
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("the driver is already running")
+        self._stop.clear()
+        wall0, sim0 = self._clock(), self.world.t_s
+
+        def run() -> None:
+            while not self._stop.is_set():
+                self.tick(wall0 + self.dropped_s / self.speed, sim0)
+
+        self._thread = threading.Thread(target=run, name="spreg-sim", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None

@@ -218,3 +218,41 @@ def test_a_planned_surface_bounds_the_scope_too():
         worst = max(worst, float(anatomy.sdf(core.tip_position_ct[None])[0])
                     + core.model.tip_radius_mm)
     assert worst <= 0.2 and dev.robot.state().insertion_mm > 5.0
+
+
+def test_real_time_driver_paces_the_clock(anatomy):
+    from app.devices.sim.world import RealTimeDriver
+
+    world = SimWorld(anatomy, SimConfig(with_camera=False))
+    now = [100.0]
+    slept = []
+    driver = RealTimeDriver(world, clock=lambda: now[0], sleep=slept.append)
+    driver.tick(100.0, 0.0)  # no wall time has passed: nothing to do, a short sleep
+    assert world.t_s == 0.0 and slept
+    now[0] = 100.2
+    driver.tick(100.0, 0.0)  # 0.2 s of wall time: 20 steps of 10 ms
+    assert world.t_s == pytest.approx(0.2)
+    now[0] = 101.2  # a 1 s stall: catch up by at most 0.25 s, count the rest as dropped
+    driver.tick(100.0, 0.0)
+    assert world.t_s == pytest.approx(0.45) and driver.dropped_s == pytest.approx(0.75)
+    fast = RealTimeDriver(SimWorld(anatomy, SimConfig(with_camera=False)), speed=2.0,
+                          clock=lambda: now[0], sleep=slept.append)
+    fast.tick(101.1, 0.0)  # 0.1 s of wall time at 2x: 0.2 s simulated
+    assert fast.world.t_s == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="speed"):
+        RealTimeDriver(world, speed=0.0)
+
+
+def test_divergence_warps_distally_and_statically(anatomy):
+    from app.devices.sim.patient import SimPatient
+
+    p = SimPatient(anatomy, np.random.default_rng(0), divergence_mm=4.0,
+                   breathing=BreathingConfig(enabled=False))
+    tree = anatomy.tree
+    top = tree[0].points[:1]
+    deep = tree.all_points()[np.linalg.norm(tree.all_points() - top, axis=1).argsort()[-200:]]
+    assert np.linalg.norm(p.displacement_ct(top, 0.0)) < 1e-9
+    d0, d5 = p.displacement_ct(deep, 0.0), p.displacement_ct(deep, 5.0)
+    np.testing.assert_allclose(d0, d5)  # static
+    mags = np.linalg.norm(d0, axis=1)
+    assert 0.5 < mags.max() <= 4.0 + 1e-9
