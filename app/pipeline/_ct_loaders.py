@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from app.pipeline._dicom import load_dicom_series
 from app.pipeline._safe_zip import extract_zip_safely
+from app.pipeline.sitk_io import from_sitk
 from app.pipeline.volume import CTLoadError, CTVolume, SeriesInfo
 
 __all__ = ["load_ct_any"]
@@ -138,7 +139,8 @@ def _load_image(path: Path, fmt: str) -> CTVolume:
     size = image.GetSize()
     if min(size) < 2:
         raise CTLoadError(path, f"image size {size} is a single slice, not a CT volume")
-    hu = _hu_dtype(sitk.GetArrayFromImage(image)).transpose(2, 1, 0)  # [k, j, i] -> [i, j, k]
+    raw, t = from_sitk(image)
+    hu = _hu_dtype(raw)
     lowest = float(hu.min())
     if lowest > AIR_CHECK_HU:
         raise CTLoadError(
@@ -146,11 +148,6 @@ def _load_image(path: Path, fmt: str) -> CTVolume:
             f"no voxel below {AIR_CHECK_HU:.0f} HU (lowest {lowest:g}): a chest CT in Hounsfield "
             "units always contains air; this looks like a label map, a mask or another modality",
         )
-    direction = np.array(image.GetDirection(), dtype=np.float64).reshape(3, 3)
-    spacing = np.array(image.GetSpacing(), dtype=np.float64)
-    t = np.eye(4)
-    t[:3, :3] = direction @ np.diag(spacing)
-    t[:3, 3] = image.GetOrigin()
     info = SeriesInfo(
         source_path=str(path),
         source_format=fmt,

@@ -36,6 +36,7 @@ from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.atomic import atomic_dir, write_json_atomic, write_text_atomic
 from app.pipeline.centerline import CenterlineConfig, extract_centerline_tree
 from app.pipeline.segmentation import SegmentationConfig, segment_airways
+from app.pipeline.sitk_io import from_sitk, to_sitk
 from app.pipeline.surface import decimate, mesh_from_mask
 from app.pipeline.volume import CTVolume, SeriesInfo
 
@@ -157,21 +158,12 @@ def centerline_csv(tree: AirwayTree) -> str:
 
 
 def _write_mask(path: Path, mask: NDArray[np.bool_], ct_T_ijk: NDArray) -> None:
-    img = sitk.GetImageFromArray(np.ascontiguousarray(mask.astype(np.uint8).transpose(2, 1, 0)))
-    spacing = np.linalg.norm(ct_T_ijk[:3, :3], axis=0)
-    img.SetSpacing([float(s) for s in spacing])
-    img.SetDirection([float(v) for v in (ct_T_ijk[:3, :3] / spacing).ravel()])
-    img.SetOrigin([float(v) for v in ct_T_ijk[:3, 3]])
-    sitk.WriteImage(img, str(path), useCompression=True)
+    sitk.WriteImage(to_sitk(mask.astype(np.uint8), ct_T_ijk), str(path), useCompression=True)
 
 
 def _read_mask(path: Path) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
-    img = sitk.ReadImage(str(path))
-    mask = sitk.GetArrayFromImage(img).transpose(2, 1, 0).astype(bool)
-    m = np.eye(4)
-    m[:3, :3] = np.array(img.GetDirection()).reshape(3, 3) @ np.diag(img.GetSpacing())
-    m[:3, 3] = img.GetOrigin()
-    return mask, m
+    mask, ct_T_ijk = from_sitk(sitk.ReadImage(str(path)))
+    return mask.astype(bool), ct_T_ijk
 
 
 def save_plan(plan: Plan, out_dir: str | os.PathLike, *, overwrite: bool = False) -> Path:
