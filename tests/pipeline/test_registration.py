@@ -96,8 +96,8 @@ def test_principal_directions_follow_a_line():
 
 
 def test_too_few_points_are_refused(tree):
-    short = tree.by_name("Trachea").points[:40]  # 19.5 mm: under 20 points 1 mm apart
-    with pytest.raises(RegistrationError, match=r"only 2\d valid trajectory points.*at least 30"):
+    short = tree.by_name("Trachea").points[:40]  # 19.5 mm: fewer than 20 points 1 mm apart
+    with pytest.raises(RegistrationError, match=r"only 1\d valid trajectory points.*at least 30"):
         da_icp(short, tree.all_points())
     with pytest.raises(RegistrationError, match="shape"):
         da_icp(np.zeros((5, 2)), tree.all_points())
