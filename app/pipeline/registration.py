@@ -173,13 +173,16 @@ def _icp(target: _Target, b: NDArray, vb: NDArray, init: NDArray, cfg: DaIcpConf
     residual = np.sqrt(d_pos)
     trimmed = np.sort(residual)[:n_keep]
     return t, float(np.sqrt(np.mean(trimmed**2))), it, converged, alpha, residual, float(
-        np.mean(residual < 3.0))
+        np.mean(d_or))
 
 
-def _score(residual: NDArray, cap_mm: float = 10.0) -> float:
-    """Robust fit score (mm): RMS of residuals capped at ``cap_mm``; a wrong pose that trims
-    its misfits away still pays for them here."""
-    return float(np.sqrt(np.mean(np.minimum(residual, cap_mm) ** 2)))
+def _score(out: tuple, cap_mm: float = 10.0, orientation_mm: float = 10.0) -> float:
+    """Robust fit score (mm) of an :func:`_icp` result: RMS of residuals capped at ``cap_mm``
+    (a wrong pose that trims its misfits away still pays for them here) plus the mean
+    orientation disagreement (0-4) times ``orientation_mm`` (a pose that lays the survey across
+    the branches pays too)."""
+    residual, mean_or = out[5], out[6]
+    return float(np.sqrt(np.mean(np.minimum(residual, cap_mm) ** 2)) + orientation_mm * mean_or)
 
 
 def _starts(b: NDArray, c: NDArray, roll_steps: int) -> list[NDArray]:
@@ -208,7 +211,8 @@ def _starts(b: NDArray, c: NDArray, roll_steps: int) -> list[NDArray]:
 def _trachea_starts(b: NDArray, trachea_ct: NDArray, roll_steps: int,
                     first_mm: float = 30.0) -> list[NDArray]:
     """Starts that put the trajectory's first ``first_mm`` (the scope enters through the
-    trachea) along the trachea, pointing distally, turned about it in ``roll_steps`` steps."""
+    trachea) along the upper trachea, pointing distally, turned about it in ``roll_steps``
+    steps."""
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(b, axis=0), axis=1))])
     head = b[arc <= first_mm]
     if len(head) < 5:
@@ -224,7 +228,10 @@ def _trachea_starts(b: NDArray, trachea_ct: NDArray, roll_steps: int,
         align = np.eye(3) if cos > 0 else rotation_about_axis(np.cross(axis_b, other), np.pi)
     else:
         align = rotation_about_axis(v, float(np.arccos(cos)))
-    centre_c = trachea_ct[len(trachea_ct) // 2]
+    # the scope enters from above: put the head's centre just below the trachea's top
+    arc_c = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trachea_ct, axis=0), axis=1))])
+    i = int(np.searchsorted(arc_c, min(first_mm / 2 + 10.0, arc_c[-1])))
+    centre_c = trachea_ct[min(i, len(trachea_ct) - 1)]
     out = []
     for k in range(roll_steps):
         r = rotation_about_axis(axis_c, 2 * np.pi * k / roll_steps) @ align
@@ -288,7 +295,7 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
     coarse = []
     for s in starts:
         out = _icp(target, b[::step], vb[::step], s, cfg, cfg.coarse_iterations)
-        coarse.append((_score(out[5]), out[0]))
+        coarse.append((_score(out), out[0]))
     coarse.sort(key=lambda x: x[0])
     finals = []
     for _, s in coarse[: cfg.refine_best]:
@@ -296,8 +303,9 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
         # polish by position alone: the orientation term finds the basin, but near the optimum
         # it prefers neighbours whose direction agrees better, which biases the fit slightly
         finals.append(_icp(target, b, vb, t, cfg, cfg.max_iterations, fixed_alpha=0.0))
-    finals.sort(key=lambda r: _score(r[5]))
-    t, rms, it, conv, alpha, residual, inliers = finals[0]
+    finals.sort(key=_score)
+    t, rms, it, conv, alpha, residual, _ = finals[0]
+    inliers = float(np.mean(residual < 3.0))
     distinct = [f[1] for f in finals[1:]
                 if _rotation_angle(f[0][:3, :3] @ t[:3, :3].T) > np.radians(10)]
     second = distinct[0] if distinct else float("inf")
