@@ -36,6 +36,7 @@ __all__ = [
     "RegistrationError",
     "RegistrationResult",
     "da_icp",
+    "icp_point_to_point",
     "principal_directions",
     "thin_trajectory",
 ]
@@ -315,3 +316,31 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
 
 def _rotation_angle(r: NDArray) -> float:
     return float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
+
+
+def icp_point_to_point(trajectory_em: ArrayLike, centerline_ct: ArrayLike, *,
+                       init_ct_T_em: ArrayLike | None = None, max_distance_mm: float = 20.0,
+                       max_iterations: int = 100, thin_mm: float = 1.0) -> NDArray[np.float64]:
+    """Baseline: Open3D's plain point-to-point ICP (no orientation term, no global search).
+
+    Without ``init_ct_T_em`` it starts from the centroids aligned and no rotation, as a plain
+    ICP does; returns ``ct_T_em``.
+    """
+    import open3d as o3d
+
+    b = thin_trajectory(trajectory_em, thin_mm)
+    c = np.asarray(centerline_ct, dtype=np.float64)
+    if len(b) < 3:
+        raise RegistrationError("fewer than 3 valid trajectory points")
+    if init_ct_T_em is None:
+        init = np.eye(4)
+        init[:3, 3] = c.mean(axis=0) - b.mean(axis=0)
+    else:
+        init = np.asarray(init_ct_T_em, dtype=np.float64)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(b))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c))
+    result = o3d.pipelines.registration.registration_icp(
+        src, dst, max_distance_mm, init,
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=max_iterations))
+    return np.asarray(result.transformation, dtype=np.float64)

@@ -103,3 +103,21 @@ def test_too_few_points_are_refused(tree):
         da_icp(np.zeros((5, 2)), tree.all_points())
     with pytest.raises(RegistrationError, match="centerline"):
         da_icp(_survey(tree), np.zeros((3, 3)))
+
+
+def test_plain_icp_baseline_works_from_a_small_rotation_only(tree):
+    from app.pipeline.registration import icp_point_to_point
+
+    survey = _survey(tree)
+    targets = np.array([tree.by_name(n).points[-1] for n in ("RUL", "BronInt", "LUL", "LLL")])
+
+    def target_error(rotvec_deg):
+        em_T_ct = np.eye(4)
+        em_T_ct[:3, :3] = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
+        em_T_ct[:3, 3] = [30.0, -20.0, 10.0]
+        traj = survey @ em_T_ct[:3, :3].T + em_T_ct[:3, 3]
+        err = icp_point_to_point(traj, tree.all_points()) @ em_T_ct
+        return np.linalg.norm(targets @ err[:3, :3].T + err[:3, 3] - targets, axis=1).mean()
+
+    assert target_error([0.0, 0.0, 8.0]) < 1.0  # close enough: plain ICP converges
+    assert target_error([0.0, 150.0, 0.0]) > 10.0  # upside down: it has no global search
