@@ -57,7 +57,7 @@ class DaIcpConfig:
     tolerance_mm: float = 0.01
     alpha_bounds: tuple[float, float] = (0.1, 1000.0)
     roll_steps: int = 12
-    coarse_iterations: int = 20
+    coarse_iterations: int = 12
     refine_best: int = 3
 
 
@@ -292,7 +292,7 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
                                  2 * cfg.roll_steps) or _starts(b, c, cfg.roll_steps)
     else:
         starts = _starts(b, c, cfg.roll_steps)
-    step = max(1, len(b) // 150)  # the coarse stage works on a subsample
+    step = max(1, len(b) // 60)  # the coarse stage works on a subsample
     coarse = []
     for s in starts:
         out = _icp(target, b[::step], vb[::step], s, cfg, cfg.coarse_iterations)
