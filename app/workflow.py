@@ -438,8 +438,14 @@ class Workflow:
         return self._route
 
     # ------------------------------------------------------------------ Model
-    def start_model(self, client: Client, kind: str | None = None) -> None:
-        """Prepare the perception model (``kind`` from ``model_choices``; default the first)."""
+    def start_model(self, client: Client, kind: str | None = None, *,
+                    train_minutes: float | None = None) -> None:
+        """Prepare the perception model (``kind`` from ``model_choices``; default the first).
+
+        ``train_minutes`` bounds a model that trains for this patient (1 to 600 minutes);
+        the step then runs for that long in the background, with progress, until it ends or
+        is cancelled.
+        """
         self.control.check(client)
         self._require(Step.PLAN, "prepare the model")
         choices = self.backend.model_choices()
@@ -447,9 +453,14 @@ class Workflow:
         if kind not in choices:
             raise WorkflowError(f"model {kind!r} is not available",
                                 f"choose one of {', '.join(choices)}")
+        if train_minutes is not None and not (math.isfinite(train_minutes)
+                                              and 1.0 <= train_minutes <= 600.0):
+            raise WorkflowError(f"training time {train_minutes} min is outside 1..600",
+                                "set the training minutes between 1 and 600")
+        options = {} if train_minutes is None else {"train_minutes": float(train_minutes)}
 
         def work(progress) -> str:
-            prepared = self.backend.prepare_model(kind, self._plan, progress)
+            prepared = self.backend.prepare_model(kind, self._plan, progress, **options)
             with self._lock:
                 self._model_kind, self._prepared = kind, prepared
             return self.backend.model_note(kind)

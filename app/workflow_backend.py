@@ -9,8 +9,10 @@ protocol.
 
 from __future__ import annotations
 
+import shutil
+import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -18,7 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.devices.base import TrackerSample
+from app.pipeline.amapt.patient import PatientTrainingConfig
 from app.pipeline.perception import Perceiver
+from app.pipeline.phantom import cache_root
 from app.pipeline.plan import Plan
 from app.pipeline.registration import RegistrationResult
 
@@ -30,6 +34,7 @@ __all__ = [
     "AutopilotLike",
     "Backend",
     "DeviceSet",
+    "TRAIN_KIND",
     "SimBackend",
 ]
 
@@ -37,6 +42,9 @@ __all__ = [
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "data" / "amapt_default.pt"
 
 Progress = Callable[[float, str], None]
+
+#: The model choice that trains AMAPT for the loaded patient in the background.
+TRAIN_KIND = "amapt-train-for-patient"
 
 
 class AutopilotLike(Protocol):
@@ -86,8 +94,10 @@ class Backend(Protocol):
         """Perceiver kinds this backend can make, the preferred first."""
     def model_note(self, kind: str) -> str:
         """A sentence for the page about ``kind`` (e.g. that the oracle reads the truth)."""
-    def prepare_model(self, kind: str, plan: Plan, progress: Progress) -> Any:
-        """Load (or train) the model of ``kind``; returned to :meth:`make_perceiver`."""
+    def prepare_model(self, kind: str, plan: Plan, progress: Progress, *,
+                      train_minutes: float | None = None) -> Any:
+        """Load (or train, for up to ``train_minutes``) the model of ``kind``; returned to
+        :meth:`make_perceiver`. Raising from ``progress`` cancels it."""
     def open_devices(self, plan: Plan, *, seed: int, speed: float) -> DeviceSet: ...
     def make_perceiver(self, kind: str, prepared: Any, plan: Plan, devices: DeviceSet
                        ) -> Perceiver: ...
@@ -100,22 +110,39 @@ class SimBackend:
     """The simulated patient, robot, tracker and camera (see the module docstring).
 
     ``speed`` > 1 runs the simulated world faster than the wall clock (a quicker demo).
+    The model choice :data:`TRAIN_KIND` trains AMAPT for the loaded patient
+    (:func:`app.pipeline.amapt.patient.train_for_patient`, settings ``training``) into a new
+    folder under ``models_root``.
     """
 
     name = "simulator"
 
     def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 15.0,
-                 camera_px: int = 160) -> None:
+                 camera_px: int = 160, models_root: Path | None = None,
+                 training: PatientTrainingConfig | None = None) -> None:
         # 15 frames/s of 160 px: what the predictor consumes (its input is 160 px), and what
         # a 2-core machine renders in real time beside the page (224 px at 20 Hz fell behind)
         self.weights = Path(weights)
         self.camera_rate_hz = float(camera_rate_hz)
         self.camera_px = int(camera_px)
+        self.models_root = Path(models_root) if models_root is not None else (
+            cache_root() / "models")
+        self.training = training or PatientTrainingConfig()
+        self._trained: str | None = None  # the summary of the last patient training
 
     def model_choices(self) -> tuple[str, ...]:
-        return ("amapt", "oracle") if self.weights.is_file() else ("oracle",)
+        shipped = ("amapt",) if self.weights.is_file() else ()
+        return (*shipped, "oracle", TRAIN_KIND)
 
     def model_note(self, kind: str) -> str:
+        if kind == TRAIN_KIND:
+            if self._trained is not None:
+                return f"AMAPT {self._trained}"
+            t = self.training
+            return (f"Renders {t.n_frames} frames from this patient's plan and trains AMAPT on "
+                    f"them in the background for at most the minutes set below (default "
+                    f"{t.time_budget_s / 60:.0f}); Cancel stops it. A few CPU minutes give a "
+                    "weak model: read the validation figures when it ends.")
         if kind == "oracle":
             missing = "" if self.weights.is_file() else (
                 f"No trained AMAPT weights are shipped ({self.weights.name} absent), so ")
@@ -124,16 +151,39 @@ class SimBackend:
                     "only).")
         return f"AMAPT network with the shipped weights ({self.weights.name})."
 
-    def prepare_model(self, kind: str, plan: Plan, progress: Progress) -> Any:
+    def prepare_model(self, kind: str, plan: Plan, progress: Progress, *,
+                      train_minutes: float | None = None) -> Any:
         if kind not in self.model_choices():
             raise ValueError(f"model {kind!r} is not available here (choices: "
                              f"{', '.join(self.model_choices())})")
+        if kind == TRAIN_KIND:
+            return self._train(plan, progress, train_minutes)
         progress(0.5, f"preparing {kind}")
         if kind == "amapt":
             from app.survey import make_perceiver
 
             return make_perceiver("amapt", plan, model_path=self.weights)
         return None
+
+    def _train(self, plan: Plan, progress: Progress, minutes: float | None) -> Any:
+        from app.pipeline.amapt.patient import train_for_patient
+        from app.survey import make_perceiver
+
+        cfg = self.training if minutes is None else replace(self.training,
+                                                            time_budget_s=60.0 * minutes)
+        uid = (plan.ct_info.series_instance_uid or "plan").replace(".", "")[-12:]
+        stem = self.models_root / f"{uid}-{time.strftime('%Y%m%d-%H%M%S')}"
+        folder, n = stem, 1
+        while folder.exists():
+            folder, n = stem.with_name(f"{stem.name}-{n}"), n + 1
+        self._trained = None
+        try:
+            result = train_for_patient(plan, folder, cfg, progress=progress)
+        except BaseException:  # cancelled or failed: no half-trained model is left to pick up
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        self._trained = result.summary()
+        return make_perceiver("amapt", plan, model_path=result.model_path)
 
     def open_devices(self, plan: Plan, *, seed: int, speed: float) -> DeviceSet:
         from app.devices.sim.world import RealTimeDriver, SimConfig
@@ -160,7 +210,7 @@ class SimBackend:
 
     def make_perceiver(self, kind: str, prepared: Any, plan: Plan, devices: DeviceSet
                        ) -> Perceiver:
-        if kind == "amapt" and prepared is not None:
+        if kind in ("amapt", TRAIN_KIND) and prepared is not None:
             return prepared
         from app.survey import make_perceiver
 

@@ -179,7 +179,8 @@ class DeviceBackend:
                 "so Drive records a manual survey: drive the scope by hand through the main "
                 "airways, then Stop and Register.")
 
-    def prepare_model(self, kind: str, plan: Any, progress) -> None:
+    def prepare_model(self, kind: str, plan: Any, progress, *,
+                      train_minutes: float | None = None) -> None:
         if kind != "none":
             raise ValueError(f"model {kind!r} is not available with real devices (no robot)")
         progress(1.0, "manual recording: no perception model needed")

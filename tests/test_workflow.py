@@ -151,6 +151,46 @@ def test_real_planning_reports_progress_and_can_be_cancelled(tmp_path, phantom_d
         wf.start_model(OP)
 
 
+def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir, fast_plan):
+    from app.pipeline.amapt.patient import PatientTrainingConfig
+    from app.pipeline.amapt.predictor import AmaptPredictor
+    from app.workflow_backend import TRAIN_KIND, SimBackend
+
+    tiny = PatientTrainingConfig(n_frames=40, image_px=64, batch_size=8, d_model=16,
+                                 head_hidden=32, max_steps=4)
+    backend = SimBackend(tmp_path / "no-weights.pt", models_root=tmp_path / "models",
+                         training=tiny)
+    assert backend.model_choices() == ("oracle", TRAIN_KIND)
+    wf = _wf(tmp_path, phantom_dir, backend)
+    wf.load_ct_path(OP, str(phantom_dir / "dicom"))
+    _wait(wf, Step.LOAD_CT, StepStatus.DONE)
+    wf.start_plan(OP)
+    _wait(wf, Step.PLAN, StepStatus.DONE)
+    with pytest.raises(WorkflowError, match="outside 1..600"):
+        wf.start_model(OP, TRAIN_KIND, train_minutes=0.0)
+    assert "trains AMAPT" in backend.model_note(TRAIN_KIND)
+
+    wf.start_model(OP, TRAIN_KIND, train_minutes=5)  # cancelled while it renders or trains
+    wf.cancel(OP)
+    v = _wait(wf, Step.MODEL, StepStatus.IDLE, StepStatus.DONE, StepStatus.FAILED)
+    assert v.status is StepStatus.IDLE and "cancelled" in v.message
+
+    wf.start_model(OP, TRAIN_KIND, train_minutes=5)
+    messages = set()
+    while wf.snapshot().step(Step.MODEL).status is StepStatus.RUNNING:
+        messages.add(wf.snapshot().step(Step.MODEL).message.split(" ")[0])
+        time.sleep(0.01)
+    v = wf.snapshot().step(Step.MODEL)
+    assert v.status is StepStatus.DONE, v
+    assert {"rendering", "training:"} <= messages
+    snap = wf.snapshot()
+    assert snap.model_kind == TRAIN_KIND and "trained on 40 frames" in snap.model_note
+    (run,) = (tmp_path / "models").iterdir()  # the cancelled run left nothing behind
+    assert (run / "model" / "model.pt").is_file() and (run / "model" / "history.json").is_file()
+    perceiver = backend.make_perceiver(TRAIN_KIND, wf._prepared, wf._plan, None)
+    assert isinstance(perceiver, AmaptPredictor)
+
+
 def test_actions_out_of_order_are_refused_with_a_hint(tmp_path, phantom_dir, fast_plan):
     wf = _wf(tmp_path, phantom_dir)
     for action, match in ((lambda: wf.start_plan(OP), "Load CT is not done"),

@@ -184,7 +184,7 @@ class ScriptedBackend:
     def model_note(self, kind: str) -> str:
         return "scripted survey (test)"
 
-    def prepare_model(self, kind, plan, progress):
+    def prepare_model(self, kind, plan, progress, **options):
         progress(0.5, "nothing to load")
         return None
 

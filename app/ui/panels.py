@@ -22,6 +22,7 @@ import viser
 
 from app.devices.base import RobotCommand
 from app.workflow import Step, StepStatus, Workflow, WorkflowError, WorkflowSnapshot
+from app.workflow_backend import TRAIN_KIND
 from app.workflow_export import FORMATS
 
 __all__ = ["ProcedurePanel"]
@@ -185,9 +186,17 @@ class ProcedurePanel:
         choices = self.workflow.backend.model_choices()
         with self._step_folder(gui, Step.MODEL):
             self.model = gui.add_dropdown("Perception", choices, initial_value=choices[0])
-            self._button(gui, "Prepare model", lambda c: self.workflow.start_model(
-                c, self.model.value))
+            self.train_minutes = gui.add_number("Training minutes", initial_value=20.0,
+                                                min=1.0, max=600.0, step=1.0,
+                                                hint="only for " + TRAIN_KIND)
+            self._button(gui, "Prepare model", self._start_model)
+            self._button(gui, "Cancel training", lambda c: self.workflow.cancel(c))
             self.model_md = gui.add_markdown("")
+
+    def _start_model(self, client) -> None:
+        kind = self.model.value
+        minutes = float(self.train_minutes.value) if kind == TRAIN_KIND else None
+        self.workflow.start_model(client, kind, train_minutes=minutes)
 
     def _drive(self, gui) -> None:
         wf = self.workflow
