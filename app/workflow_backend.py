@@ -117,11 +117,11 @@ class SimBackend:
 
     name = "simulator"
 
-    def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 15.0,
+    def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 20.0,
                  camera_px: int = 160, models_root: Path | None = None,
                  training: PatientTrainingConfig | None = None) -> None:
-        # 15 frames/s of 160 px: what the predictor consumes (its input is 160 px), and what
-        # a 2-core machine renders in real time beside the page (224 px at 20 Hz fell behind)
+        # 160 px: the predictor's input, and what a 2-core machine renders at 20 Hz in real
+        # time beside the page (224 px at 20 Hz fell behind)
         self.weights = Path(weights)
         self.camera_rate_hz = float(camera_rate_hz)
         self.camera_px = int(camera_px)

@@ -3,13 +3,16 @@
 ``python bench/demo_trial.py`` starts ``spreg demo`` with a fresh cache and session folder,
 then drives the page in Debian's chromium (playwright) as a user would: take control, load the
 demo phantom, plan, prepare the model, start the traversal, wait for the survey to end,
-register, accept, download the .tfm. Prints the wall time at each step; the server's output
-and two screenshots go to ``bench/out/``.
+register, accept, download the .tfm. Prints the wall time at each step and the live views'
+frame rate the server logged while streaming; the server's output and two screenshots go to
+``bench/out/``.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -98,6 +101,11 @@ def main() -> None:
         finally:
             proc.terminate()
             proc.wait(10)
+    rates = [float(m.group(1)) for m in re.finditer(
+        r"live views: ([0-9.]+) frames/s", (OUT / "demo_trial_server.log").read_text())]
+    if rates:
+        print(f"live views while streaming (server log, every 10 s): min {min(rates):.1f}, "
+              f"median {statistics.median(rates):.1f} frames/s over {len(rates)} reports")
 
 
 if __name__ == "__main__":

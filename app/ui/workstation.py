@@ -170,14 +170,28 @@ class WorkstationApp:
 
     # ------------------------------------------------------------------ the refresh loop
     def _loop(self) -> None:
+        """Refresh at ``rate_hz`` on a fixed schedule (the work's own time is not added to
+        the period); after a stall longer than a period it starts afresh rather than
+        catching up. Every 10 s of streaming the pushed frame rate goes to the log."""
         period = 1.0 / self.rate_hz
         tick = 0
-        while not self._stop.wait(period):
+        due = time.monotonic() + period
+        logged = time.monotonic()
+        while not self._stop.wait(max(due - time.monotonic(), 0.0)):
             try:
                 self._refresh(tick)
             except Exception:  # keep the page alive; the log says what broke
                 log.exception("UI refresh failed")
             tick += 1
+            now = time.monotonic()
+            due = due + period if now - due < period else now + period
+            if now - logged >= 10.0:
+                logged = now
+                fps = self.stats.fps()
+                if fps > 0:
+                    compose = sorted(self.stats.compose_s)
+                    log.info("live views: %.1f frames/s pushed (server side), compose %.0f ms "
+                             "median", fps, 1e3 * compose[len(compose) // 2] if compose else 0)
 
     def _refresh(self, tick: int) -> None:
         wf = self.workflow
