@@ -81,10 +81,12 @@ def main() -> None:
                 mark("model ready")
                 press("Start traversal")
                 mark("traversal started")
+                page.get_by_role("tab", name="Views").first.click()  # watch it, as a user would
                 end = time.monotonic() + 300
                 while time.monotonic() < end and "every landmark reached" not in page.content():
                     time.sleep(2)
                 mark("survey ended")
+                page.get_by_role("tab", name="Procedure").first.click()
                 press("Register (DA-ICP)")
                 see("confidence")
                 mark("registered")

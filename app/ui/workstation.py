@@ -48,6 +48,7 @@ class LiveStats:
     pushes: deque = field(default_factory=lambda: deque(maxlen=120))
     compose_s: deque = field(default_factory=lambda: deque(maxlen=120))
     actions: dict[str, float] = field(default_factory=dict)
+    actions_wall: dict[str, float] = field(default_factory=dict)  # time.time(), vs a browser's
     action_events: dict[str, threading.Event] = field(default_factory=dict)
 
     def fps(self) -> float:
@@ -58,6 +59,7 @@ class LiveStats:
 
     def action(self, name: str) -> None:
         self.actions[name] = time.monotonic()
+        self.actions_wall[name] = time.time()
         self.action_events.setdefault(name, threading.Event()).set()
 
     def event(self, name: str) -> threading.Event:

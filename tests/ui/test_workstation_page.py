@@ -74,14 +74,21 @@ def shot(page, name: str) -> None:
     page.screenshot(path=str(SHOTS / f"{name}.png"))
 
 
+_MARK_PRESS = """() => document.addEventListener("pointerdown",
+    () => { window.__spregPressedAt = Date.now(); }, {capture: true, once: true})"""
+
+
 def click(page, app, label: str, timeout_s: float = 30.0) -> float:
-    """Click a button and return the seconds until its callback ran on the server."""
+    """Click a button and return the seconds from the press in the page (its pointerdown; the
+    browser and the server share this machine's clock) until its callback ran on the server.
+    Playwright's own waiting for the button (scrolling, a busy page) is not counted."""
     ev = app.stats.event(label)
     ev.clear()
-    t0 = time.monotonic()
+    page.evaluate(_MARK_PRESS)
     page.get_by_role("button", name=label, exact=True).first.click()
     assert ev.wait(timeout_s), f"{label}: the click did not reach the server"
-    return app.stats.actions[label] - t0
+    pressed_ms = page.evaluate("() => window.__spregPressedAt")
+    return app.stats.actions_wall[label] - pressed_ms / 1000.0
 
 
 def text(page, fragment: str) -> None:
