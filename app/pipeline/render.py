@@ -144,7 +144,8 @@ class EndoscopeRenderer:
             self._face_ids = np.concatenate([ids, [-1]]).astype(np.int32)
 
     def cast(self, ct_T_cam: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-        """(distance_mm (N,), face index (N,) with -1 for a miss, normals_ct (N, 3), dirs_ct)."""
+        """(distance_mm (N,), face index (N,) int32 with -1 for a miss, normals_ct (N, 3),
+        dirs_ct)."""
         dist, prim, normals, dirs = self._cast(ct_T_cam)
         return dist, prim, normals, dirs.copy()
 
@@ -156,8 +157,9 @@ class EndoscopeRenderer:
         np.matmul(self._dirs_cam, m[:3, :3].T.astype(np.float32), out=rays[:, 3:])
         hit = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_THREADS)
         dist = hit["t_hit"].numpy()
-        prim = hit["primitive_ids"].numpy().astype(np.int64)
-        prim[prim >= self._n_faces] = -1  # INVALID_ID where nothing is hit
+        # uint32 ids read as int32 without a copy: open3d's INVALID_ID (2^32 - 1, nothing hit)
+        # is -1 then (meshes have far fewer than 2^31 faces)
+        prim = hit["primitive_ids"].numpy().view(np.int32)
         return dist, prim, hit["primitive_normals"].numpy(), rays[:, 3:]
 
     def render(self, ct_T_cam: NDArray) -> RenderResult:
@@ -165,8 +167,11 @@ class EndoscopeRenderer:
         cam = self.camera
         sh = self.shading
         dist, prim, normals, dirs = self._cast(ct_T_cam)  # dist is inf where nothing is hit
-        # in place, in float32, scaled to 0-255 up front: the shading costs far less than the cast
-        cos_i = np.einsum("ij,ij->i", normals, dirs)
+        # in place, in float32, scaled to 0-255 up front, one channel at a time (1-D arrays:
+        # numpy's (N, 3) broadcasting costs several times more): the cast dominates
+        cos_i = normals[:, 0] * dirs[:, 0]
+        cos_i += normals[:, 1] * dirs[:, 1]
+        cos_i += normals[:, 2] * dirs[:, 2]
         np.abs(cos_i, out=cos_i)  # light at the eye: L = -ray
         falloff = dist * np.float32(1.0 / sh.light_mm)
         np.multiply(falloff, falloff, out=falloff)
@@ -180,12 +185,14 @@ class EndoscopeRenderer:
             np.multiply(spec, spec, out=spec)  # cos^(2^k)
         spec *= falloff
         spec *= np.float32(255.0 * sh.specular * sh.exposure)
-        colour = np.asarray(sh.colour, dtype=np.float32) * np.float32(sh.exposure)
-        rgb = np.multiply(diffuse[:, None], colour[None, :])
-        rgb += spec[:, None]
-        np.clip(rgb, 0.0, 255.0, out=rgb)
+        rgb = np.empty((len(dist), 3), dtype=np.uint8)
+        channel = np.empty_like(diffuse)
+        for c, value in enumerate(sh.colour):
+            np.multiply(diffuse, np.float32(value * sh.exposure), out=channel)
+            channel += spec
+            np.clip(channel, 0.0, 255.0, out=channel)
+            rgb[:, c] = channel
         depth = dist * self._dirs_cam[:, 2]
-        ids = self._face_ids[prim]
+        ids = self._face_ids.take(prim)  # -1 (a miss) takes the last entry, -1
         shape = (cam.height, cam.width)
-        return RenderResult(rgb.astype(np.uint8).reshape(*shape, 3),
-                            depth.reshape(shape), ids.reshape(shape).astype(np.int32))
+        return RenderResult(rgb.reshape(*shape, 3), depth.reshape(shape), ids.reshape(shape))
