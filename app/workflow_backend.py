@@ -117,11 +117,11 @@ class SimBackend:
 
     name = "simulator"
 
-    def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 20.0,
+    def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 25.0,
                  camera_px: int = 160, models_root: Path | None = None,
                  training: PatientTrainingConfig | None = None) -> None:
-        # 160 px: the predictor's input, and what a 2-core machine renders at 20 Hz in real
-        # time beside the page (224 px at 20 Hz fell behind)
+        # 160 px: the predictor's input; 25 Hz keeps the live views above 15 frames/s on a
+        # 2-core machine that also runs the browser (224 px at 20 Hz fell behind real time)
         self.weights = Path(weights)
         self.camera_rate_hz = float(camera_rate_hz)
         self.camera_px = int(camera_px)

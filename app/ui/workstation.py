@@ -108,7 +108,7 @@ class WorkstationApp:
 
     def __init__(self, workflow: Workflow, *, title: str = "SpReg workstation",
                  note: str = "", demo_ct: Path | None = None, host: str = "127.0.0.1",
-                 port: int = 8080, rate_hz: float = 20.0) -> None:
+                 port: int = 8080, rate_hz: float = 30.0) -> None:
         self.workflow = workflow
         self.title, self.note, self.demo_ct = title, note, demo_ct
         self.rate_hz = rate_hz
