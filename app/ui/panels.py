@@ -274,7 +274,10 @@ class ProcedurePanel:
         self.ct_md.content = "" if ct is None else "\n".join(
             f"- {k}: {v}" for k, v in ct.items())
         self.plan_md.content = snap.plan_summary
-        self.model_md.content = snap.model_note
+        chosen = self.model.value  # the note of the perception chosen in the dropdown
+        shown = snap.model_kind or snap.model_choices[0]  # the one the snapshot's note is of
+        self.model_md.content = (snap.model_note if chosen == shown
+                                 else self.workflow.backend.model_note(chosen))
         d = snap.drive
         self.drive_md.content = "" if d is None else (
             f"State **{d.state}** ({d.mode}), toward {d.target_name}; {d.elapsed_s:.0f} s, "
