@@ -134,7 +134,6 @@ class EndoscopeRenderer:
         self._scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
         self._dirs_cam = self.camera.ray_directions().reshape(-1, 3).astype(np.float32)
         self._rays = np.empty((len(self._dirs_cam), 6), dtype=np.float32)  # reused per frame
-        self._n_faces = len(f)
         if face_branch_ids is None:
             self._face_ids = np.full(len(f) + 1, -1, dtype=np.int32)
         else:
