@@ -310,7 +310,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch, lr=args.lr, backbone=args.backbone,
         image_size=(args.size, args.size), kl=not args.no_kl, seed=args.seed, half=args.half,
         time_budget_s=None if args.time_budget is None else 60.0 * args.time_budget,
-        device=args.device)
+        device=args.device, lr_schedule=args.schedule,
+        init_weights=None if args.init is None else str(args.init))
     with tqdm(total=1000, desc="training", disable=args.quiet,
               bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}"
               ) as bar:
@@ -342,6 +343,10 @@ def _add_train_parser(sub) -> None:
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (1e-4)")
     p.add_argument("--backbone", choices=("resnet18", "resnet50"), default="resnet18")
     p.add_argument("--size", type=int, default=160, help="network input width and height (160)")
+    p.add_argument("--schedule", choices=("constant", "cosine"), default="constant",
+                   help="learning rate: constant (the paper's) or a cosine fall to lr/50")
+    p.add_argument("--init", type=Path, metavar="MODEL",
+                   help="start from these weights (a model.pt of the same network)")
     p.add_argument("--no-kl", action="store_true", help="ablation: no gaze KL term (eq. 4)")
     p.add_argument("--seed", type=int, default=0, help="weights, split, order and gaze seed")
     p.add_argument("--resume", action="store_true", help="continue MODEL_DIR/checkpoint.pt")

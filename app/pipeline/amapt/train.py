@@ -26,6 +26,11 @@ heatmap and D (:func:`~app.pipeline.amapt.gaze.physician_attention_map`; every r
 Each frame's gaze is drawn from ``default_rng([seed, 7, frame_index])``, so it is the same in
 every epoch and run. ``kl=False`` is the ablation without the gaze prior (``w_KL = 0``).
 
+Schedule. The paper keeps Adam's rate constant; ``lr_schedule="cosine"`` lets it fall to a fiftieth
+along half a cosine, which settles a short run (a CPU's hours) better. ``init_weights`` starts
+from a saved model instead of random weights: going on with a fresh data set when a run begins
+to fit its frames rather than the airways, or fine-tuning.
+
 Validation metrics (:func:`perception_metrics`), for the airway ids of generations 0-3 when the
 tree is known (all ids of the data set otherwise): isVis and subVis F1 (thresholded at 0.5,
 micro-averaged over frames and ids), and, over the airways that are truly visible, the median
@@ -61,7 +66,14 @@ from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.amapt.dataset import AmaptDataset
 from app.pipeline.amapt.gaze import NoGazeError, physician_attention_map, synthetic_gaze
 from app.pipeline.amapt.losses import LossWeights, amapt_loss, targets_from_batch
-from app.pipeline.amapt.model import AmaptModel, AmaptOutput, preprocess, save_model, token_grid
+from app.pipeline.amapt.model import (
+    AmaptModel,
+    AmaptOutput,
+    load_model,
+    preprocess,
+    save_model,
+    token_grid,
+)
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 
 __all__ = [
@@ -69,7 +81,9 @@ __all__ = [
     "PerceptionMetrics",
     "TrainConfig",
     "TrainResult",
+    "LR_SCHEDULES",
     "eval_airway_mask",
+    "learning_rate",
     "load_frames",
     "perception_metrics",
     "predict_frames",
@@ -78,6 +92,7 @@ __all__ = [
 ]
 
 Progress = Callable[[float, str], None]
+LR_SCHEDULES = ("constant", "cosine")
 CHECKPOINT = "checkpoint.pt"
 MODEL = "model.pt"
 HISTORY = "history.json"
@@ -114,6 +129,12 @@ class TrainConfig:
     max_steps : stop after this many optimizer steps in all (None: no limit).
     half : write ``model.pt`` in float16.
     device : "cpu", "cuda", "cuda:1"...; None picks CUDA when present.
+    lr_schedule : "constant" (the paper's) or "cosine": the rate falls from ``lr`` to
+        ``lr / 50`` along half a cosine over the run (its share done: steps over all steps,
+        or wall time over ``time_budget_s`` when that is larger).
+    init_weights : a model file (:func:`~app.pipeline.amapt.model.save_model`) whose weights
+        start the run instead of random ones (fine-tuning, or going on with new data); it must
+        have this run's backbone, size and number of airway ids.
     """
 
     epochs: int = 120
@@ -134,6 +155,8 @@ class TrainConfig:
     max_steps: int | None = None
     half: bool = False
     device: str | None = None
+    lr_schedule: str = "constant"
+    init_weights: str | None = None
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -143,6 +166,9 @@ class TrainConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if self.gaze not in ("synthetic", "none"):
             raise ValueError(f"gaze must be 'synthetic' or 'none', got {self.gaze!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got "
+                             f"{self.lr_schedule!r}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.checkpoint_every_steps < 1 or self.checkpoint_every_epochs < 1:
@@ -358,6 +384,24 @@ def _load_checkpoint(path: Path, config: TrainConfig, dataset: AmaptDataset) -> 
     return ck
 
 
+def learning_rate(config: TrainConfig, done: float) -> float:
+    """The learning rate once the share ``done`` (0..1) of the run has passed."""
+    if config.lr_schedule == "constant":
+        return config.lr
+    floor = config.lr / 50.0
+    return floor + (config.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * min(max(done, 0.0),
+                                                                               1.0)))
+
+
+def _initial_weights(model: AmaptModel, path: str) -> None:
+    """Load ``path``'s weights into ``model``, which must have the same architecture."""
+    src = load_model(path)
+    if src.config != model.config:
+        raise ValueError(f"{path}: its network ({src.config}) is not this run's "
+                         f"({model.config})")
+    model.load_state_dict(src.state_dict())
+
+
 # --- the loop ----------------------------------------------------------------------------------
 def _split(n: int, config: TrainConfig) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     perm = np.random.default_rng([config.seed, 1]).permutation(n)
@@ -420,7 +464,10 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
 
     torch.manual_seed(config.seed)
     model = AmaptModel(config.backbone, dataset.max_airways, config.d_model, config.image_size,
-                       config.head_hidden).to(device)
+                       config.head_hidden)
+    if config.init_weights and not (resume and ckpt_path.exists()):
+        _initial_weights(model, config.init_weights)
+    model = model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     epoch = batch0 = step = 0
     history: list[dict] = []
@@ -470,6 +517,11 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
         for b in range(batch0, n_batches):
             idx = order[b * config.batch_size:(b + 1) * config.batch_size]
             images, targets = _batch(frames, idx, gaze, exists, device)
+            done = step / max(total, 1)
+            if config.time_budget_s:
+                done = max(done, (clock() - t_start) / config.time_budget_s)
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(config, done)
             loss = amapt_loss(net(images), targets, weights)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()

@@ -15,6 +15,7 @@ from app.pipeline.amapt.train import (
     CheckpointError,
     TrainConfig,
     eval_airway_mask,
+    learning_rate,
     load_frames,
     perception_metrics,
     synthetic_attention,
@@ -81,6 +82,36 @@ def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
               resume=True)
 
 
+def test_the_cosine_schedule_falls_to_a_fiftieth(tiny, tmp_path):
+    cfg = TrainConfig(lr=1e-3, lr_schedule="cosine")
+    assert learning_rate(cfg, 0.0) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 0.5) == pytest.approx((1e-3 + 2e-5) / 2)
+    assert learning_rate(cfg, 1.0) == pytest.approx(2e-5) == learning_rate(cfg, 1.5)
+    assert learning_rate(TrainConfig(lr=1e-3), 0.9) == 1e-3  # the paper's constant rate
+    _, ds = tiny
+    train(TrainConfig(epochs=2, kl=False, lr_schedule="cosine", **TINY), ds, tmp_path / "m")
+    ck = torch.load(tmp_path / "m" / "checkpoint.pt", weights_only=True)
+    # the last of the 4 steps ran with the rate of 3/4 of the run
+    assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(learning_rate(cfg, 0.75))
+
+
+def test_a_run_can_start_from_saved_weights(tiny, tmp_path):
+    _, ds = tiny
+    first = train(TrainConfig(epochs=1, kl=False, **TINY), ds, tmp_path / "a")
+    tiny_lr = {**TINY, "lr": 1e-12}  # Adam moves each weight by about lr: nothing visible
+    again = train(TrainConfig(epochs=1, kl=False, init_weights=str(first.model_path), **tiny_lr),
+                  ds, tmp_path / "b")
+    fresh = train(TrainConfig(epochs=1, kl=False, **tiny_lr), ds, tmp_path / "c")
+    # the learnt parameters (BatchNorm's running statistics follow the data whatever the rate)
+    a, b, c = (dict(load_model(r.model_path).named_parameters()) for r in (first, again, fresh))
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-6)
+    assert any(not torch.allclose(a[n].float(), c[n].float()) for n in a)
+    with pytest.raises(ValueError, match="not this run's"):
+        train(TrainConfig(epochs=1, init_weights=str(first.model_path),
+                          **{**TINY, "d_model": 8}), ds, tmp_path / "d")
+
+
 def test_synthetic_attention_is_a_distribution_near_the_farthest_airway(tiny):
     _, ds = tiny
     frames = load_frames(ds, (32, 32))  # resized from 64 x 64 px
@@ -120,5 +151,7 @@ def test_bad_configs_are_refused():
         TrainConfig(gaze="tobii")
     with pytest.raises(ValueError, match="lr"):
         TrainConfig(lr=0)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
     assert TrainConfig(kl=False).loss_weights.kl_weight == 0.0
     assert TrainConfig().loss_weights.kl_weight == 1.0
