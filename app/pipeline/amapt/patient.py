@@ -36,14 +36,20 @@ class PatientTrainingConfig:
     ``n_frames`` frames of ``image_px`` square (the network's input); ``time_budget_s`` of
     training (rendering comes on top: about 80 frames/s on 2 cores); ``max_steps`` caps the
     optimizer steps (None: only the budget and the epochs); ``lr`` is Adam's rate (3e-4 learnt
-    faster than the paper's 1e-4 in the short runs a CPU affords); ``batch_size``, ``d_model``
-    and ``head_hidden`` as in :class:`~app.pipeline.amapt.train.TrainConfig`.
+    faster than the paper's 1e-4 in the short runs a CPU affords) and ``lr_schedule`` how it
+    changes ("cosine": it falls as the budget runs out, so that the run ends settled);
+    ``init_weights`` a model file of the same network to start from (the shipped default:
+    lumen and bifurcation features carry over between patients) instead of random weights;
+    ``batch_size``, ``d_model`` and ``head_hidden`` as in
+    :class:`~app.pipeline.amapt.train.TrainConfig`.
     """
 
     n_frames: int = 6000
     time_budget_s: float = 20 * 60.0
     image_px: int = 160
     lr: float = 3e-4
+    lr_schedule: str = "cosine"
+    init_weights: str | None = None
     batch_size: int = 32
     d_model: int = 256
     head_hidden: int = 256
@@ -131,7 +137,8 @@ def train_for_patient(plan: Plan, out_dir: str | os.PathLike,
     result = train(TrainConfig(lr=cfg.lr, batch_size=cfg.batch_size,
                                image_size=(cfg.image_px, cfg.image_px), d_model=cfg.d_model,
                                head_hidden=cfg.head_hidden, seed=cfg.seed, time_budget_s=budget,
-                               max_steps=cfg.max_steps, half=True),
+                               max_steps=cfg.max_steps, half=True,
+                               lr_schedule=cfg.lr_schedule, init_weights=cfg.init_weights),
                    dataset, out / "model", tree=plan.tree, progress=trained, clock=clock)
     if not cfg.keep_dataset:
         shutil.rmtree(out / "dataset", ignore_errors=True)

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
+import torch
 import trimesh
 
 from app.pipeline.amapt.model import load_model
@@ -43,6 +46,19 @@ def test_renders_trains_and_reports_one_rising_progress(plan, tmp_path):
     assert rendering and max(rendering) <= TINY.render_share + 1e-9
     assert len(training) == 3 and min(training) > TINY.render_share
     assert "trained on 20 frames" in res.summary() and "3 steps" in res.summary()
+
+
+def test_it_can_start_from_other_weights_and_anneals_its_rate(plan, tmp_path):
+    first = train_for_patient(plan, tmp_path / "a", TINY)
+    # a rate too small to move anything: the learnt parameters are the starting ones
+    res = train_for_patient(plan, tmp_path / "b",
+                            replace(TINY, init_weights=str(first.model_path), lr=1e-12))
+    a, b = (dict(load_model(r.model_path).named_parameters()) for r in (first, res))
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-6)
+    config = json.loads((tmp_path / "b" / "model" / "history.json").read_text())["config"]
+    assert config["lr_schedule"] == "cosine"
+    assert config["init_weights"] == str(first.model_path)
 
 
 def test_a_raising_progress_stops_it_and_the_folder_is_not_reused(plan, tmp_path):
