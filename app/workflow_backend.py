@@ -112,7 +112,8 @@ class SimBackend:
     ``speed`` > 1 runs the simulated world faster than the wall clock (a quicker demo).
     The model choice :data:`TRAIN_KIND` trains AMAPT for the loaded patient
     (:func:`app.pipeline.amapt.patient.train_for_patient`, settings ``training``) into a new
-    folder under ``models_root``.
+    folder under ``models_root``, starting from the shipped weights when they are of the same
+    network (:meth:`start_weights`).
     """
 
     name = "simulator"
@@ -130,6 +131,25 @@ class SimBackend:
         self.training = training or PatientTrainingConfig()
         self._trained: str | None = None  # the summary of the last patient training
 
+    def start_weights(self, cfg: PatientTrainingConfig) -> str | None:
+        """The weights a patient training starts from: ``cfg.init_weights`` when set, else the
+        shipped weights when they are of the network ``cfg`` trains (None: random weights)."""
+        if cfg.init_weights is not None:
+            return cfg.init_weights
+        from app.pipeline.amapt.dataset import MAX_AIRWAYS
+        from app.pipeline.amapt.model import AmaptConfig, ModelFileError, read_model_config
+
+        if not self.weights.is_file():
+            return None
+        try:
+            shipped = read_model_config(self.weights)
+        except (OSError, ModelFileError):
+            return None
+        wanted = AmaptConfig(backbone="resnet18", max_airways=MAX_AIRWAYS,
+                             d_model=cfg.d_model, image_size=(cfg.image_px, cfg.image_px),
+                             head_hidden=cfg.head_hidden)
+        return str(self.weights) if shipped == wanted else None
+
     def model_choices(self) -> tuple[str, ...]:
         shipped = ("amapt",) if self.weights.is_file() else ()
         return (*shipped, "oracle", TRAIN_KIND)
@@ -139,10 +159,12 @@ class SimBackend:
             if self._trained is not None:
                 return f"AMAPT {self._trained}"
             t = self.training
+            start = ("starting from the shipped weights" if self.start_weights(t)
+                     else "from random weights")
             return (f"Renders {t.n_frames} frames from this patient's plan and trains AMAPT on "
-                    f"them in the background for at most the minutes set below (default "
-                    f"{t.time_budget_s / 60:.0f}); Cancel stops it. A few CPU minutes give a "
-                    "weak model: read the validation figures when it ends.")
+                    f"them ({start}) in the background for at most the minutes set below "
+                    f"(default {t.time_budget_s / 60:.0f}); Cancel stops it. A few CPU minutes "
+                    "give a weak model: read the validation figures when it ends.")
         if kind == "oracle":
             missing = "" if self.weights.is_file() else (
                 f"No trained AMAPT weights are shipped ({self.weights.name} absent), so ")
@@ -171,6 +193,7 @@ class SimBackend:
 
         cfg = self.training if minutes is None else replace(self.training,
                                                             time_budget_s=60.0 * minutes)
+        cfg = replace(cfg, init_weights=self.start_weights(cfg))
         uid = (plan.ct_info.series_instance_uid or "plan").replace(".", "")[-12:]
         stem = self.models_root / f"{uid}-{time.strftime('%Y%m%d-%H%M%S')}"
         folder, n = stem, 1

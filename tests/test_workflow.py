@@ -12,6 +12,7 @@ import socket
 import threading
 import time
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -189,6 +190,24 @@ def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir,
     assert (run / "model" / "model.pt").is_file() and (run / "model" / "history.json").is_file()
     perceiver = backend.make_perceiver(TRAIN_KIND, wf._prepared, wf._plan, None)
     assert isinstance(perceiver, AmaptPredictor)
+
+
+def test_patient_training_starts_from_shipped_weights_of_the_same_network(tmp_path):
+    from app.pipeline.amapt.model import AmaptModel, save_model
+    from app.pipeline.amapt.patient import PatientTrainingConfig
+    from app.workflow_backend import TRAIN_KIND, SimBackend
+
+    shipped = save_model(AmaptModel("resnet18", 300, 16, (64, 64), 32), tmp_path / "w.pt")
+    same = PatientTrainingConfig(image_px=64, d_model=16, head_hidden=32)
+    backend = SimBackend(shipped, training=same)
+    assert backend.start_weights(same) == str(shipped)
+    assert "starting from the shipped weights" in backend.model_note(TRAIN_KIND)
+    assert backend.start_weights(replace(same, image_px=96)) is None  # another network
+    assert backend.start_weights(replace(same, init_weights="mine.pt")) == "mine.pt"
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    assert SimBackend(tmp_path / "bad.pt").start_weights(same) is None
+    assert SimBackend(tmp_path / "absent.pt").start_weights(same) is None
+    assert "from random weights" in SimBackend(tmp_path / "absent.pt").model_note(TRAIN_KIND)
 
 
 def test_actions_out_of_order_are_refused_with_a_hint(tmp_path, phantom_dir, fast_plan):
