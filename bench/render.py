@@ -3,7 +3,8 @@
 ``python bench/render.py`` renders 200 poses along the trachea and main bronchi of the default
 phantom's lumen mesh (0.7 mm marching cubes) and prints the median frame time of the full render
 (rays, cast, shading, depth, branch ids) beside the baseline in the same run: open3d's own
-``cast_rays`` alone on the same rays, the floor any renderer on this library pays.
+``cast_rays`` alone on the same rays, the floor any renderer on this library pays. It does so
+for the default smooth (Phong-interpolated) shading and for flat shading (the faces' normals).
 Writes ``bench/out/render.json``.
 """
 
@@ -40,33 +41,38 @@ def main() -> None:
     mesh = truth.lumen_mesh(step_mm=0.7)
     ids = label_faces_by_branch(mesh.vertices, mesh.faces, truth.tree)
     cam = CameraModel(256, 256)
-    r = EndoscopeRenderer(mesh.vertices, mesh.faces, face_branch_ids=ids, camera=cam)
     poses = _poses(truth.tree)
-    r.render(poses[0])  # warm-up
-    full, cast_only = [], []
-    for t in poses:
-        t0 = time.perf_counter()
-        r.render(t)
-        full.append(time.perf_counter() - t0)
-        dirs = r._dirs_cam @ t[:3, :3].T.astype(np.float32)
-        rays = o3d.core.Tensor(np.ascontiguousarray(
-            np.concatenate([np.broadcast_to(t[:3, 3].astype(np.float32), dirs.shape), dirs], 1)))
-        t0 = time.perf_counter()
-        r._scene.cast_rays(rays)
-        cast_only.append(time.perf_counter() - t0)
-    row = {"faces": len(mesh.faces), "size": [cam.width, cam.height], "frames": len(poses),
-           "render_ms_median": 1e3 * float(np.median(full)),
-           "render_fps_median": 1.0 / float(np.median(full)),
-           "cast_only_ms_median": 1e3 * float(np.median(cast_only)),
-           "render_over_cast": float(np.median(full) / np.median(cast_only))}
-    print(f"{'faces':>8} {'frames':>6} {'render_ms':>9} {'fps':>6} {'cast_only_ms':>12} "
-          f"{'render/cast':>11}")
-    print(f"{row['faces']:>8} {row['frames']:>6} {row['render_ms_median']:>9.1f} "
-          f"{row['render_fps_median']:>6.0f} {row['cast_only_ms_median']:>12.1f} "
-          f"{row['render_over_cast']:>11.2f}")
+    rows = []
+    print(f"{'shading':>8} {'faces':>8} {'frames':>6} {'render_ms':>9} {'fps':>6} "
+          f"{'cast_only_ms':>12} {'render/cast':>11}")
+    for smooth in (True, False):
+        r = EndoscopeRenderer(mesh.vertices, mesh.faces, face_branch_ids=ids, camera=cam,
+                              smooth=smooth)
+        r.render(poses[0])  # warm-up
+        full, cast_only = [], []
+        for t in poses:
+            t0 = time.perf_counter()
+            r.render(t)
+            full.append(time.perf_counter() - t0)
+            dirs = r._dirs_cam @ t[:3, :3].T.astype(np.float32)
+            rays = o3d.core.Tensor(np.ascontiguousarray(np.concatenate(
+                [np.broadcast_to(t[:3, 3].astype(np.float32), dirs.shape), dirs], 1)))
+            t0 = time.perf_counter()
+            r._scene.cast_rays(rays)
+            cast_only.append(time.perf_counter() - t0)
+        row = {"shading": "smooth" if smooth else "flat", "faces": len(mesh.faces),
+               "size": [cam.width, cam.height], "frames": len(poses),
+               "render_ms_median": 1e3 * float(np.median(full)),
+               "render_fps_median": 1.0 / float(np.median(full)),
+               "cast_only_ms_median": 1e3 * float(np.median(cast_only)),
+               "render_over_cast": float(np.median(full) / np.median(cast_only))}
+        rows.append(row)
+        print(f"{row['shading']:>8} {row['faces']:>8} {row['frames']:>6} "
+              f"{row['render_ms_median']:>9.1f} {row['render_fps_median']:>6.0f} "
+              f"{row['cast_only_ms_median']:>12.1f} {row['render_over_cast']:>11.2f}")
     out = Path(__file__).resolve().parent / "out"
     out.mkdir(exist_ok=True)
-    (out / "render.json").write_text(json.dumps(row, indent=1))
+    (out / "render.json").write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

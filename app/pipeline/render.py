@@ -4,8 +4,11 @@ The camera follows the OpenCV convention (``cam`` frame: +z viewing direction, +
 +y image down); a pose is ``ct_T_cam`` (LPS mm). Rays are built here from the intrinsics, unit
 length, so open3d's hit distance is in mm (this avoids ``create_rays_pinhole``'s rotated image
 and non-unit rays). The light sits at the tip: Lambertian diffuse plus Blinn-Phong specular,
-both with inverse-square falloff. Outputs per pixel: colour, linear depth (z in ``cam``, mm)
-and the branch id of the surface hit (-1 where nothing is hit).
+both with inverse-square falloff. Shading is smooth (Phong): the normal at a hit is interpolated
+from the area-weighted vertex normals by the hit's barycentric coordinates, so a segmented
+mesh's facets do not show as flat polygons (they do with ``smooth=False``). Outputs per pixel:
+colour, linear depth (z in ``cam``, mm) and the branch id of the surface hit (-1 where nothing
+is hit).
 """
 
 from __future__ import annotations
@@ -106,6 +109,19 @@ def label_faces_by_branch(vertices_ct: NDArray, faces: NDArray, tree: AirwayTree
     return tree.nearest(centroids).branch_id.astype(np.int32)
 
 
+def _vertex_normals(vertices: NDArray[np.float32], faces: NDArray) -> NDArray[np.float32]:
+    """Unit vertex normals: the sum of the adjacent faces' normals weighted by their areas
+    (the faces' winding orients them; a vertex whose faces cancel keeps a zero normal)."""
+    v = vertices.astype(np.float64)
+    f = faces.astype(np.int64)
+    face_n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 x area
+    acc = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(acc, f[:, k], face_n)
+    n = np.linalg.norm(acc, axis=1, keepdims=True)
+    return (acc / np.maximum(n, 1e-12)).astype(np.float32)
+
+
 class EndoscopeRenderer:
     """Ray-cast renderer of one lumen mesh (see the module docstring).
 
@@ -117,11 +133,12 @@ class EndoscopeRenderer:
     face_branch_ids : (F,) int, optional
         Branch id per face (see :func:`label_faces_by_branch`).
     camera, shading : CameraModel, Shading
+    smooth : interpolated vertex normals (True) or the faces' own normals.
     """
 
     def __init__(self, vertices_ct: NDArray, faces: NDArray, *,
                  face_branch_ids: NDArray | None = None, camera: CameraModel | None = None,
-                 shading: Shading | None = None) -> None:
+                 shading: Shading | None = None, smooth: bool = True) -> None:
         v = np.ascontiguousarray(vertices_ct, dtype=np.float32)
         f = np.ascontiguousarray(faces, dtype=np.uint32)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not len(f):
@@ -132,6 +149,8 @@ class EndoscopeRenderer:
         self.shading = shading or Shading()
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+        # the three corner normals of every face (F, 9), for Phong interpolation; None: flat
+        self._corner_normals = _vertex_normals(v, f)[f].reshape(len(f), 9) if smooth else None
         self._dirs_cam = self.camera.ray_directions().reshape(-1, 3).astype(np.float32)
         self._rays = np.empty((len(self._dirs_cam), 6), dtype=np.float32)  # reused per frame
         if face_branch_ids is None:
@@ -159,7 +178,22 @@ class EndoscopeRenderer:
         # uint32 ids read as int32 without a copy: open3d's INVALID_ID (2^32 - 1, nothing hit)
         # is -1 then (meshes have far fewer than 2^31 faces)
         prim = hit["primitive_ids"].numpy().view(np.int32)
-        return dist, prim, hit["primitive_normals"].numpy(), rays[:, 3:]
+        if self._corner_normals is None:
+            return dist, prim, hit["primitive_normals"].numpy(), rays[:, 3:]
+        # Phong normals: point = (1 - u - w) p0 + u p1 + w p2 (Embree's barycentrics)
+        uv = hit["primitive_uvs"].numpy()
+        u, w = uv[:, 0], uv[:, 1]
+        corners = self._corner_normals.take(np.maximum(prim, 0), axis=0)  # misses: face 0
+        w0 = np.float32(1.0) - u - w
+        normals = np.empty((len(prim), 3), dtype=np.float32)
+        for c in range(3):
+            col = corners[:, c] * w0
+            col += corners[:, 3 + c] * u
+            col += corners[:, 6 + c] * w
+            normals[:, c] = col
+        norm = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+        normals /= np.maximum(norm, np.float32(1e-12))[:, None]
+        return dist, prim, normals, rays[:, 3:]
 
     def render(self, ct_T_cam: NDArray) -> RenderResult:
         """Render the view from pose ``ct_T_cam`` (4x4, LPS mm)."""

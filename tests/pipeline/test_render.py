@@ -126,3 +126,24 @@ def test_bad_inputs_are_refused():
         r.render(bad)
     with pytest.raises(ValueError, match="fov_rad"):
         CameraModel(fov_rad=4.0)
+
+
+@pytest.mark.parametrize("smooth", [True, False])
+def test_smooth_shading_interpolates_the_surface_normal(smooth):
+    # an octagonal prism: its flat faces are 22.5 deg off the round tube's normal at their edges
+    mesh = trimesh.creation.cylinder(radius=R_MM, height=LENGTH_MM, sections=8)
+    mesh.apply_translation([0.0, 0.0, LENGTH_MM / 2])
+    cam = CameraModel(65, 65, math.radians(90))
+    r = EndoscopeRenderer(mesh.vertices, mesh.faces, camera=cam, smooth=smooth)
+    dist, prim, normals, dirs = r.cast(_pose([0.0, 0.0, 20.0], [0.0, 0.0, 1.0]))
+    points = np.array([0.0, 0.0, 20.0]) + dist[:, None] * dirs
+    wall = (prim >= 0) & (points[:, 2] > 25.0) & (points[:, 2] < 50.0)  # away from the caps
+    radial = points[wall] * [1.0, 1.0, 0.0]
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    n = normals[wall]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    err = np.degrees(np.arccos(np.clip(np.abs((n * radial).sum(axis=1)), 0.0, 1.0)))
+    if smooth:
+        assert err.mean() < 3.0 and err.max() < 6.0, (err.mean(), err.max())
+    else:  # the faces' own normals
+        assert err.mean() > 8.0 and err.max() > 20.0, (err.mean(), err.max())

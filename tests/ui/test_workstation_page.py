@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from app.pipeline.phantom import SIZES, PhantomConfig
+from app.workflow import Step, StepStatus
 from tests.ui._browser import CHROMIUM, FLAGS, free_port
 
 SHOTS = Path(__file__).parent / "_screenshots"
@@ -117,7 +118,13 @@ def test_load_plan_model(page, app):
     click(page, app, "Plan")
     text(page, "branches (generations")
     click(page, app, "Prepare model")
-    text(page, "oracle perceiver drives")
+    text(page, "oracle perceiver drives")  # the note of the chosen model (shown before too)
+    end = time.monotonic() + 120
+    while app.workflow.snapshot().step(Step.MODEL).status not in (
+            StepStatus.DONE, StepStatus.FAILED) and time.monotonic() < end:
+        time.sleep(0.2)
+    model = app.workflow.snapshot().step(Step.MODEL)
+    assert model.status is StepStatus.DONE, model
     shot(page, "02_planned")
 
 
