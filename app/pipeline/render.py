@@ -4,9 +4,11 @@ The camera follows the OpenCV convention (``cam`` frame: +z viewing direction, +
 +y image down); a pose is ``ct_T_cam`` (LPS mm). Rays are built here from the intrinsics, unit
 length, so open3d's hit distance is in mm (this avoids ``create_rays_pinhole``'s rotated image
 and non-unit rays). The light sits at the tip: Lambertian diffuse plus Blinn-Phong specular,
-both with inverse-square falloff. Shading is smooth (Phong): the normal at a hit is interpolated
-from the area-weighted vertex normals by the hit's barycentric coordinates, so a segmented
-mesh's facets do not show as flat polygons (they do with ``smooth=False``). Outputs per pixel:
+both with inverse-square falloff. Shading is flat (each face's own normal) by default, the
+fastest; ``smooth=True`` interpolates the area-weighted vertex normals by the hit's barycentric
+coordinates (Phong shading, about 10 % slower), so that a segmented mesh's facets do not show as
+flat polygons: the AMAPT training frames and the simulated camera use it, so that a network does
+not learn the facets of one mesh. Outputs per pixel:
 colour, linear depth (z in ``cam``, mm) and the branch id of the surface hit (-1 where nothing
 is hit).
 """
@@ -133,12 +135,12 @@ class EndoscopeRenderer:
     face_branch_ids : (F,) int, optional
         Branch id per face (see :func:`label_faces_by_branch`).
     camera, shading : CameraModel, Shading
-    smooth : interpolated vertex normals (True) or the faces' own normals.
+    smooth : interpolated vertex normals (True) or the faces' own normals (False, the default).
     """
 
     def __init__(self, vertices_ct: NDArray, faces: NDArray, *,
                  face_branch_ids: NDArray | None = None, camera: CameraModel | None = None,
-                 shading: Shading | None = None, smooth: bool = True) -> None:
+                 shading: Shading | None = None, smooth: bool = False) -> None:
         v = np.ascontiguousarray(vertices_ct, dtype=np.float32)
         f = np.ascontiguousarray(faces, dtype=np.uint32)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not len(f):

@@ -2,9 +2,9 @@
 
 It renders the same kind of ray cast as :mod:`app.pipeline.render` but with its own appearance
 so that perception faces a domain gap as on a real patient: a red-pink mucosa with a procedural
-3-D texture (mottling and vessel-like bands), sharp specular highlights, vignetting, barrel
-lens distortion, slowly drifting exposure (auto-gain), sensor noise, and motion blur along the
-image when the tip moves fast.
+3-D texture (mottling and vessel-like bands), smooth (Phong) shading, sharp specular highlights,
+vignetting, barrel lens distortion, slowly drifting exposure (auto-gain), sensor noise, and
+motion blur along the image when the tip moves fast.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class SimCameraCore:
                  appearance: CameraAppearance | None = None) -> None:
         self.camera = camera or CameraModel()
         self.appearance = appearance or CameraAppearance()
-        self._renderer = EndoscopeRenderer(vertices_ct, faces, camera=self.camera)
+        self._renderer = EndoscopeRenderer(vertices_ct, faces, camera=self.camera, smooth=True)
         self._rng = rng
         # texture: plane waves of 0.8-2.5 mm wavelength; vessels: thin bands of a slower pattern
         dirs = rng.normal(size=(4, 3))

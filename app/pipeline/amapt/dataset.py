@@ -125,6 +125,9 @@ class DatasetConfig:
     poses: PoseConfig = field(default_factory=PoseConfig)
     labels: LabelConfig = field(default_factory=LabelConfig)
     appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
+    #: Phong shading (interpolated vertex normals): a network then does not learn the facets of
+    #: the planned mesh, which the camera's view of the real (or simulated) airway does not have
+    smooth_shading: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_airways <= 4096:
@@ -136,7 +139,8 @@ class DatasetConfig:
         """The JSON form written to (and compared from) the manifest."""
         return json.loads(json.dumps({"frames_per_shard": self.frames_per_shard,
                                       "poses": asdict(self.poses), "labels": asdict(self.labels),
-                                      "appearance": asdict(self.appearance)}))
+                                      "appearance": asdict(self.appearance),
+                                      "smooth_shading": self.smooth_shading}))
 
 
 def tree_sha256(tree: AirwayTree) -> str:
@@ -197,7 +201,8 @@ class FrameGenerator:
         self.config = cfg = config or DatasetConfig()
         v, f = np.asarray(scene.vertices_ct), np.asarray(scene.faces)
         self._renderer = EndoscopeRenderer(
-            v, f, camera=cfg.camera, face_branch_ids=label_faces_by_branch(v, f, scene.tree))
+            v, f, camera=cfg.camera, face_branch_ids=label_faces_by_branch(v, f, scene.tree),
+            smooth=cfg.smooth_shading)
         self._base_shading = self._renderer.shading
         self._sdf = mesh_signed_distance(v, f)
         self._labels = LabelMaker(scene.tree, cfg.camera, cfg.labels, max_airways=cfg.max_airways)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -314,6 +315,9 @@ def test_determinism_by_seed_and_resume(bifurcation, tmp_path):
         generate_dataset(scene, tmp_path / "r", 4, seed=7, config=cfg)
     with pytest.raises(DatasetError, match="seed"):
         generate_dataset(scene, tmp_path / "r", 4, seed=9, config=cfg, resume=True)
+    with pytest.raises(DatasetError, match="generator"):  # frames of another shading
+        generate_dataset(scene, tmp_path / "r", 4, seed=7, resume=True,
+                         config=replace(cfg, smooth_shading=not cfg.smooth_shading))
     r = generate_dataset(scene, tmp_path / "r", 4, seed=7, config=cfg, resume=True)
     assert [s["n_frames"] for s in r.shards] == [2, 1, 1]
     for key, arr in r.load().items():
