@@ -158,6 +158,12 @@ def test_drive_with_live_views_teleoperation_and_emergency_stop(page, app):
         seen.add(img.get_attribute("src"))
         time.sleep(0.2)
     assert len(seen) >= 4, "the live view did not update in the browser"
+    # hold the survey: the oracle finishes it in about 45 s, sooner than a slow machine's page
+    # gets through the checks below to the take-over (a pause is taken over like a drive)
+    if app.workflow.live_status().state == "running":
+        tab(page, "Procedure")
+        click(page, app, "Pause")
+        tab(page, "Views")
     page.get_by_text("Show attention / gaze").first.click()
     text(page, "Traversal error over time")
     camera_fps = _camera_rate(app, 3.0)
