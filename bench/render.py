@@ -4,7 +4,7 @@
 phantom's lumen mesh (0.7 mm marching cubes) and prints the median frame time of the full render
 (rays, cast, shading, depth, branch ids) beside the baseline in the same run: open3d's own
 ``cast_rays`` alone on the same rays, the floor any renderer on this library pays. It does so
-for the default smooth (Phong-interpolated) shading and for flat shading (the faces' normals).
+for smooth (Phong-interpolated) shading and for the default flat shading (the faces' normals).
 Writes ``bench/out/render.json``.
 """
 

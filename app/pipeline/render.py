@@ -112,16 +112,12 @@ def label_faces_by_branch(vertices_ct: NDArray, faces: NDArray, tree: AirwayTree
 
 
 def _vertex_normals(vertices: NDArray[np.float32], faces: NDArray) -> NDArray[np.float32]:
-    """Unit vertex normals: the sum of the adjacent faces' normals weighted by their areas
-    (the faces' winding orients them; a vertex whose faces cancel keeps a zero normal)."""
-    v = vertices.astype(np.float64)
-    f = faces.astype(np.int64)
-    face_n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 x area
-    acc = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(acc, f[:, k], face_n)
-    n = np.linalg.norm(acc, axis=1, keepdims=True)
-    return (acc / np.maximum(n, 1e-12)).astype(np.float32)
+    """Unit vertex normals from open3d: the sum of the adjacent faces' normals weighted by their
+    areas (the faces' winding orients them)."""
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices.astype(np.float64)),
+                                  o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    m.compute_vertex_normals()
+    return np.asarray(m.vertex_normals, dtype=np.float32)
 
 
 class EndoscopeRenderer:
