@@ -131,9 +131,32 @@ def test_load_plan_model(page, app):
 def wait_state(app, states: tuple[str, ...], timeout_s: float) -> bool:
     """Wait until the autopilot is in one of ``states``; True if it got there in time."""
     end = time.monotonic() + timeout_s
-    while app.workflow.live_status().state not in states and time.monotonic() < end:
+    while live_state(app) not in states and time.monotonic() < end:
         time.sleep(0.1)
-    return app.workflow.live_status().state in states
+    return live_state(app) in states
+
+
+def live_state(app) -> str:
+    """The autopilot's state, or "" while the drive's devices are still opening."""
+    live = app.workflow.live_status()
+    return "" if live is None else live.state
+
+
+def hold(page, app, timeout_s: float = 60.0) -> None:
+    """Pause the survey so that it cannot finish while the test looks around (the oracle
+    drives the small phantom in under a minute). A watchdog stop (a starved simulator) is
+    resumed first, since only a driving autopilot can be paused."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        state = live_state(app)
+        if state in ("paused", "manual", "done", "aborted"):
+            return
+        if state == "stopped":
+            click(page, app, "Resume")  # refused on the page if the state moved on: re-checked
+        elif state == "running":
+            click(page, app, "Pause")
+        wait_state(app, ("paused", "manual", "done", "aborted"), 2.0)
+    raise AssertionError(f"could not pause the survey: {app.workflow.snapshot().drive}")
 
 
 def _camera_rate(app, seconds: float) -> float:
@@ -149,6 +172,11 @@ def _camera_rate(app, seconds: float) -> float:
 
 def test_drive_with_live_views_teleoperation_and_emergency_stop(page, app):
     start = click(page, app, "Start traversal")
+    # hold the survey at once: the oracle drives the small phantom in under a minute of robot
+    # time (bounded by the robot's speed, not the CPU), and the checks below must not race it;
+    # the camera keeps streaming while paused
+    hold(page, app)
+    assert app.workflow.live_status().state == "paused", app.workflow.snapshot().drive
     tab(page, "Views")
     img = page.locator("img[src^='blob:']").first
     img.wait_for()
@@ -158,12 +186,6 @@ def test_drive_with_live_views_teleoperation_and_emergency_stop(page, app):
         seen.add(img.get_attribute("src"))
         time.sleep(0.2)
     assert len(seen) >= 4, "the live view did not update in the browser"
-    # hold the survey: the oracle finishes it in about 45 s, sooner than a slow machine's page
-    # gets through the checks below to the take-over (a pause is taken over like a drive)
-    if app.workflow.live_status().state == "running":
-        tab(page, "Procedure")
-        click(page, app, "Pause")
-        tab(page, "Views")
     page.get_by_text("Show attention / gaze").first.click()
     text(page, "Traversal error over time")
     camera_fps = _camera_rate(app, 3.0)
@@ -173,8 +195,6 @@ def test_drive_with_live_views_teleoperation_and_emergency_stop(page, app):
     tab(page, "Procedure")
     page.get_by_text("Manual teleoperation").first.click()
     events = app.workflow.sessions_root / app.workflow.snapshot().session_id / "events.jsonl"
-    if app.workflow.live_status().state == "stopped":
-        click(page, app, "Resume")
     streaming_latency = click(page, app, "Take over")  # the latency with streaming ON
     tab(page, "Views")
     page.get_by_text("Show attention / gaze").first.click()  # off again, and streaming
@@ -184,10 +204,7 @@ def test_drive_with_live_views_teleoperation_and_emergency_stop(page, app):
         state = app.workflow.live_status().state
         if state == "manual":
             break
-        if state == "stopped":
-            click(page, app, "Resume")
-        if app.workflow.live_status().state == "running":
-            click(page, app, "Pause")  # take over from a pause: no race with the watchdog
+        hold(page, app)  # take over from a pause: no race with the watchdog
         click(page, app, "Take over")
         if wait_state(app, ("manual",), 5.0):
             break
@@ -201,22 +218,35 @@ def test_drive_with_live_views_teleoperation_and_emergency_stop(page, app):
     after = kinds[len(kinds) - kinds[::-1].index("takeover"):]
     # handed back, or the camera watchdog stopped the robot during manual control (safety)
     assert "handback" in after or "watchdog" in after, kinds
-    end = time.monotonic() + 90  # enough of a survey to register (the simulator may lag)
-    while app.workflow.live_status().n_em_samples < 300 and time.monotonic() < end:
-        time.sleep(0.5)
-    if app.workflow.live_status().state == "stopped":
-        click(page, app, "Resume")
+    # E-STOP at once, while most of the survey is still to drive
+    assert app.workflow.live_status().state in ("running", "stopped"), app.workflow.snapshot()
     estop = click(page, app, "EMERGENCY STOP")
+    assert wait_state(app, ("stopped",), 10.0), app.workflow.snapshot().drive
     text(page, "Resume to continue the survey")
     shot(page, "05_emergency_stop")
+    click(page, app, "Resume")
+    end = time.monotonic() + 120  # enough of a survey to register (the simulator may lag)
+    while app.workflow.live_status().state in ("running", "stopped") \
+            and len(app.workflow.live_status().landmarks_reached) < 4 \
+            and time.monotonic() < end:
+        if app.workflow.live_status().state == "stopped":  # the watchdog (a starved simulator)
+            click(page, app, "Resume")
+        time.sleep(0.5)
     print(f"\nlive views {fps:.1f} frames/s pushed server side (simulator camera "
           f"{camera_fps:.1f} new frames/s, compose {compose_ms:.0f} ms median); callbacks: "
           f"start {start:.2f} s, take over {streaming_latency:.2f} s (streaming on), "
           f"E-STOP {estop:.2f} s (streaming paused)")
     # the latencies are measurements for the issue's figures, printed, not asserted: a busy
     # CI machine must not turn a timing into a red test
-    click(page, app, "Stop")
-    text(page, "stopped after")
+    if app.workflow.snapshot().step(Step.DRIVE).status is StepStatus.RUNNING:
+        click(page, app, "Stop")  # (the survey may end on its own just before the press)
+    end = time.monotonic() + 30
+    while app.workflow.snapshot().step(Step.DRIVE).status is StepStatus.RUNNING \
+            and time.monotonic() < end:
+        time.sleep(0.2)
+    assert app.workflow.snapshot().step(Step.DRIVE).status is StepStatus.DONE, \
+        app.workflow.snapshot().step(Step.DRIVE)
+    text(page, "EM samples; reached")
 
 
 def test_register_accept_export_tfm_and_failed_push(page, app, tmp_path):
