@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -110,6 +113,24 @@ def test_a_run_can_start_from_saved_weights(tiny, tmp_path):
     with pytest.raises(ValueError, match="not this run's"):
         train(TrainConfig(epochs=1, init_weights=str(first.model_path),
                           **{**TINY, "d_model": 8}), ds, tmp_path / "d")
+
+
+def test_torchrun_trains_with_two_processes_without_code_changes(tiny, tmp_path):
+    """The README's multi-GPU command, on CPU (gloo): each process takes every second frame."""
+    _, ds = tiny
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
+    env["OMP_NUM_THREADS"] = "1"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "app.cli", "train", str(ds.path), "--out", str(tmp_path / "m"), "--epochs", "2",
+           "--batch", "9", "--size", "64", "--no-kl", "--device", "cpu", "--quiet"]
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    hist = json.loads((tmp_path / "m" / "history.json").read_text())
+    # 22 training frames (10 % validate): 11 per process, 2 batches of 9 an epoch (one: 3)
+    assert [e["step"] for e in hist["epochs"]] == [2, 4]
+    assert all(e["train_frames"] == 11 for e in hist["epochs"])  # rank 0's share
+    assert "val" in hist["epochs"][-1]  # rank 0 validates
+    assert load_model(tmp_path / "m" / "model.pt").config.image_size == (64, 64)
 
 
 def test_synthetic_attention_is_a_distribution_near_the_farthest_airway(tiny):
