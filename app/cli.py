@@ -275,7 +275,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
             bar.update(round(fraction * args.n) - bar.n)
         try:
             ds = generate_dataset(scene, args.out, args.n, seed=args.seed, config=config,
-                                  resume=args.resume, overwrite=args.overwrite, progress=progress)
+                                  resume=args.resume, overwrite=args.overwrite, progress=progress,
+                                  workers=args.workers)
         except KeyboardInterrupt:
             kept = len(open_dataset(args.out)) if (args.out / "manifest.json").exists() else 0
             print(f"interrupted: {kept} frames kept in {args.out}; add --resume to continue",
@@ -594,6 +595,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=224, help="image width and height in px (224)")
     p.add_argument("--fov", type=float, default=60.0, help="horizontal field of view in degrees")
     p.add_argument("--shard-size", type=int, default=256, help="frames per shard file (256)")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="processes rendering shards in parallel (default 1; the files are the "
+                        "same for any N)")
     p.add_argument("--retrograde", type=float, default=0.0, metavar="FRACTION",
                    help="fraction of views looking proximally (default 0)")
     p.add_argument("--no-augment", action="store_true",

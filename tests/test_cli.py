@@ -279,9 +279,10 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out and len(open_dataset(out)) == 3
     assert main([*common, "--n", "4"]) == 2
     assert "resume or overwrite" in capsys.readouterr().err
-    assert main([*common, "--n", "4", "--resume"]) == 0
+    assert main([*common, "--n", "6", "--resume", "--workers", "2"]) == 0
     ds = open_dataset(out)
-    assert len(ds) == 4 and ds.frame(3)["images"].shape == (32, 32, 3)
+    assert len(ds) == 6 and ds.frame(5)["images"].shape == (32, 32, 3)
+    assert [s["n_frames"] for s in ds.shards] == [2, 1, 2, 1]
     assert ds.manifest["plan"]["path"] == str(plan)
     with pytest.raises(SystemExit):
         main(["dataset", "--help"])

@@ -40,11 +40,13 @@ Folder layout (``FORMAT_VERSION`` 1)::
                        branch_id_at_center, pose_branch_id int16 (n,); frame_index int64 (n,)
 
 Frame ``k`` of seed ``s`` is drawn from ``numpy.random.default_rng([s, k])`` alone, so a dataset
-is reproducible, and an interrupted run resumed (``resume=True``) equals an uninterrupted one.
+is reproducible, an interrupted run resumed (``resume=True``) equals an uninterrupted one, and
+so does a run rendered by several worker processes (``workers``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -283,20 +285,80 @@ def _compatible(old: dict, new: dict) -> list[str]:
     return diff
 
 
+def _encode_shard(frames: list[DatasetFrame], first: int) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **_shard_arrays(frames, first))
+    return buf.getvalue()
+
+
+_worker_generator: FrameGenerator | None = None  # one per worker process
+
+
+def _init_worker(scene: LumenScene, config: DatasetConfig) -> None:
+    global _worker_generator
+    _worker_generator = FrameGenerator(scene, config)
+
+
+def _worker_shard(seed: int, first: int, count: int) -> bytes:
+    gen = _worker_generator
+    assert gen is not None, "the worker was not initialised"
+    return _encode_shard([gen.frame(seed, k) for k in range(first, first + count)], first)
+
+
+def _render_shards(scene: LumenScene, cfg: DatasetConfig, seed: int,
+                   ranges: list[tuple[int, int]], workers: int, report: Progress,
+                   n_frames: int) -> Iterator[tuple[int, int, bytes]]:
+    """``(first, count, npz bytes)`` of each shard, in order; with ``workers`` > 1 the shards
+    are rendered by that many processes (each with its own ray-casting scene), a few ahead."""
+    if workers <= 1:
+        gen = FrameGenerator(scene, cfg)
+        for first, count in ranges:
+            frames = []
+            for k in range(first, first + count):
+                frames.append(gen.frame(seed, k))
+                report((k + 1) / n_frames, f"frame {k + 1} of {n_frames}")
+            yield first, count, _encode_shard(frames, first)
+        return
+    import multiprocessing
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: the parent may hold open3d's and torch's threads
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker, initargs=(scene, cfg))
+    try:
+        todo, running = deque(ranges), deque()
+        while todo or running:
+            while todo and len(running) < 2 * workers:
+                first, count = todo.popleft()
+                running.append((first, count, pool.submit(_worker_shard, seed, first, count)))
+            first, count, fut = running.popleft()
+            data = fut.result()
+            report((first + count) / n_frames, f"frame {first + count} of {n_frames}")
+            yield first, count, data
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def generate_dataset(scene: LumenScene, out_dir: str | os.PathLike, n_frames: int, *,
                      seed: int = 0, config: DatasetConfig | None = None, resume: bool = False,
-                     overwrite: bool = False, progress: Progress | None = None) -> AmaptDataset:
+                     overwrite: bool = False, progress: Progress | None = None,
+                     workers: int = 1) -> AmaptDataset:
     """Render, label and write ``n_frames`` frames of ``scene`` into ``out_dir``.
 
     Shards are written one at a time (each atomically, then the manifest), so an interruption
     leaves a valid smaller dataset. ``resume`` continues an existing folder made with the same
     scene, seed and configuration up to ``n_frames`` in total; ``overwrite`` deletes the
     folder's manifest and shards first (nothing else). ``progress(fraction, message)`` is
-    called after every frame; raising from it stops the run after the last complete shard.
+    called after every frame (after every shard with several workers); raising from it stops
+    the run after the last complete shard. ``workers`` processes render shards in parallel;
+    the files are the same whatever their number (frame ``k`` depends on the seed and ``k``).
     """
     cfg = config or DatasetConfig()
     if int(n_frames) < 1:
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     if int(seed) < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     out = Path(out_dir)
@@ -320,24 +382,21 @@ def generate_dataset(scene: LumenScene, out_dir: str | os.PathLike, n_frames: in
     out.mkdir(parents=True, exist_ok=True)
     done = manifest["n_frames"]
     manifest["target_frames"] = max(int(n_frames), done)
-    gen = FrameGenerator(scene, cfg)
     report(done / n_frames if n_frames else 1.0, f"{done} of {n_frames} frames")
-    while done < n_frames:
-        count = min(cfg.frames_per_shard, n_frames - done)
-        frames = []
-        for k in range(done, done + count):
-            frames.append(gen.frame(seed, k))
-            report((k + 1) / n_frames, f"frame {k + 1} of {n_frames}")
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **_shard_arrays(frames, done))
-        data = buf.getvalue()
-        name = f"shard_{len(manifest['shards']):05d}.npz"
-        write_bytes_atomic(out / name, data)
-        manifest["shards"].append({"file": name, "first_frame": done, "n_frames": count,
-                                   "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()})
-        done += count
-        manifest["n_frames"] = done
-        write_json_atomic(out / MANIFEST, manifest, indent=1)
+    ranges = [(first, min(cfg.frames_per_shard, n_frames - first))
+              for first in range(done, n_frames, cfg.frames_per_shard)]
+    shards = _render_shards(scene, cfg, seed, ranges, int(workers), report, n_frames)
+    with contextlib.closing(shards):  # stops the workers on an error or an interruption
+        for first, count, data in shards:
+            assert first == done
+            name = f"shard_{len(manifest['shards']):05d}.npz"
+            write_bytes_atomic(out / name, data)
+            manifest["shards"].append({"file": name, "first_frame": done, "n_frames": count,
+                                       "bytes": len(data),
+                                       "sha256": hashlib.sha256(data).hexdigest()})
+            done += count
+            manifest["n_frames"] = done
+            write_json_atomic(out / MANIFEST, manifest, indent=1)
     return open_dataset(out)
 
 

@@ -41,7 +41,8 @@ class PatientTrainingConfig:
     ``init_weights`` a model file of the same network to start from (the shipped default:
     lumen and bifurcation features carry over between patients) instead of random weights;
     ``batch_size``, ``d_model`` and ``head_hidden`` as in
-    :class:`~app.pipeline.amapt.train.TrainConfig`.
+    :class:`~app.pipeline.amapt.train.TrainConfig`; ``render_workers`` processes render the
+    frames (:func:`~app.pipeline.amapt.dataset.generate_dataset`).
     """
 
     n_frames: int = 6000
@@ -57,6 +58,7 @@ class PatientTrainingConfig:
     max_steps: int | None = None
     render_share: float = 0.1
     keep_dataset: bool = False
+    render_workers: int = 1
 
     def __post_init__(self) -> None:
         if self.n_frames < 2:
@@ -125,7 +127,7 @@ def train_for_patient(plan: Plan, out_dir: str | os.PathLike,
         report(share * fraction, f"rendering training frames {round(fraction * n)}/{n}")
 
     dataset = generate_dataset(scene, out / "dataset", n, seed=cfg.seed, config=data_cfg,
-                               overwrite=True, progress=rendered)
+                               overwrite=True, progress=rendered, workers=cfg.render_workers)
     budget = cfg.time_budget_s
 
     def trained(fraction: float, message: str) -> None:

@@ -322,3 +322,36 @@ def test_determinism_by_seed_and_resume(bifurcation, tmp_path):
     assert [s["n_frames"] for s in r.shards] == [2, 1, 1]
     for key, arr in r.load().items():
         np.testing.assert_array_equal(arr, a[key])
+
+
+def test_worker_processes_write_the_same_frames(bifurcation, tmp_path):
+    scene, _ = bifurcation
+    cfg = _small(frames_per_shard=2)
+    one = generate_dataset(scene, tmp_path / "one", 5, seed=7, config=cfg)
+    calls: list[float] = []
+    two = generate_dataset(scene, tmp_path / "two", 5, seed=7, config=cfg, workers=2,
+                           progress=lambda f, m: calls.append(f))
+    assert [s["n_frames"] for s in two.shards] == [2, 2, 1]
+    for key, arr in two.load().items():
+        np.testing.assert_array_equal(arr, one.load()[key])
+    assert calls[-1] == pytest.approx(1.0) and calls == sorted(calls)
+    with pytest.raises(ValueError, match="workers"):
+        generate_dataset(scene, tmp_path / "none", 5, config=cfg, workers=0)
+
+
+def test_a_stopped_parallel_run_keeps_its_complete_shards(bifurcation, tmp_path):
+    scene, _ = bifurcation
+    cfg = _small(frames_per_shard=2)
+
+    def stop_after_the_first_shard(fraction: float, message: str) -> None:
+        if fraction >= 0.4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(scene, tmp_path / "s", 6, seed=7, config=cfg, workers=2,
+                         progress=stop_after_the_first_shard)
+    kept = open_dataset(tmp_path / "s")
+    assert len(kept) == 2 and [s["n_frames"] for s in kept.shards] == [2]
+    done = generate_dataset(scene, tmp_path / "s", 6, seed=7, config=cfg, resume=True,
+                            workers=2)
+    assert len(done) == 6
