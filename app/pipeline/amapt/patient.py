@@ -34,9 +34,10 @@ class PatientTrainingConfig:
     """How much to render and how long to train.
 
     ``n_frames`` frames of ``image_px`` square (the network's input); ``time_budget_s`` of
-    training (rendering comes on top: about 80 frames/s on 2 cores); ``max_steps`` caps the
-    optimizer steps (None: only the budget and the epochs); ``lr`` is Adam's rate (3e-4 learnt
-    faster than the paper's 1e-4 in the short runs a CPU affords) and ``lr_schedule`` how it
+    training (rendering comes on top: 40-80 frames/s on 2 cores with one worker, by processor);
+    ``max_steps`` caps the optimizer steps (None: only the budget and the epochs); ``lr`` is
+    Adam's rate (3e-4 learnt faster than the paper's 1e-4 in the short runs a CPU affords) and
+    ``lr_schedule`` how it
     changes ("cosine": it falls as the budget runs out, so that the run ends settled);
     ``init_weights`` a model file of the same network to start from (the shipped default:
     lumen and bifurcation features carry over between patients) instead of random weights;
