@@ -8,7 +8,8 @@ generator in a fixed order so that a seed reproduces it:
 1. shading (through the renderer's :class:`~app.pipeline.render.Shading`): mucosa colour,
    ambient, diffuse, specular strength and sharpness, light falloff distance, exposure;
 2. a surface-anchored mucosa texture: mottling from random 3-D plane waves at the hit points
-   (1.5-8 mm wavelengths) and thin darker vessel-like bands;
+   (0.6-8 mm wavelengths, log-uniform, so fine sub-millimetre detail is as common as coarse
+   blotches) and thin darker vessel-like bands of random width and darkness;
 3. barrel lens distortion (:class:`LensDistortion`), applied with ``cv2.remap``; the labels'
    pixels are distorted the same way;
 4. vignetting, white balance and saturation, exposure (a fixed gain or an auto-gain to a target
@@ -51,8 +52,14 @@ class AppearanceConfig:
     light_mm: Range = (12.0, 45.0)
     exposure: Range = (1.0, 2.4)
     texture_contrast: Range = (0.0, 0.3)
-    texture_wavelength_mm: Range = (1.5, 8.0)
-    vessel_probability: float = 0.5
+    #: drawn log-uniformly per wave. Fine mottling matters: with 1.5-8 mm only, a network met
+    #: the simulator camera's 0.8-2.5 mm texture as unseen, and its reference points erred
+    #: 6.1 mm against 4.6 mm on the same poses without that texture (bench notes, README).
+    texture_wavelength_mm: Range = (0.6, 8.0)
+    vessel_probability: float = 0.6
+    vessel_width: Range = (0.03, 0.09)  # band half-width, in units of the summed-sine pattern
+    vessel_darkness: Range = (0.3, 0.55)  # 0: invisible; the band's colour is scaled by
+    #                                        1 - darkness * (0.3, 1.0, 0.9) (red kept most)
     lens_k1: Range = (-0.2, 0.0)  # barrel only (negative), see LensDistortion
     vignetting: Range = (0.0, 0.6)
     channel_gain: Range = (0.93, 1.07)
@@ -70,6 +77,11 @@ class AppearanceConfig:
     jpeg_probability: float = 0.3
     jpeg_quality: tuple[int, int] = (55, 95)
 
+
+    def __post_init__(self) -> None:
+        if not 0 < self.texture_wavelength_mm[0] <= self.texture_wavelength_mm[1]:
+            raise ValueError("texture_wavelength_mm must be an increasing range of positive "
+                             f"lengths, got {self.texture_wavelength_mm}")
 
 def _u(rng: np.random.Generator, r: Range) -> float:
     return float(rng.uniform(r[0], r[1]))
@@ -148,13 +160,15 @@ def _texture(rng: np.random.Generator, cfg: AppearanceConfig, depth_mm: NDArray,
     n_waves = 4
     dirs = rng.normal(size=(n_waves, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    lam = rng.uniform(*cfg.texture_wavelength_mm, size=(n_waves, 1))
+    lo, hi = np.log(cfg.texture_wavelength_mm[0]), np.log(cfg.texture_wavelength_mm[1])
+    lam = np.exp(rng.uniform(lo, hi, size=(n_waves, 1)))
     waves_ct = dirs * (2 * np.pi / lam)
     phases = rng.uniform(0, 2 * np.pi, n_waves)
     vessel = rng.random() < cfg.vessel_probability
     vdir = rng.normal(size=(2, 3))
     vdir /= np.linalg.norm(vdir, axis=1, keepdims=True)
     vwaves_ct = vdir * (2 * np.pi / rng.uniform(5.0, 12.0, size=(2, 1)))
+    width = _u(rng, cfg.vessel_width)
     r, t = ct_T_cam[:3, :3], ct_T_cam[:3, 3]
     # k . p_ct = (R^T k) . p_cam + k . t, with p_cam = depth * (x_n, y_n, 1)
     depth = np.where(np.isfinite(depth_mm), depth_mm, 0.0).astype(np.float32)
@@ -163,7 +177,7 @@ def _texture(rng: np.random.Generator, cfg: AppearanceConfig, depth_mm: NDArray,
     arg = p_cam @ (all_waves @ r).T.astype(np.float32) + (all_waves @ t + np.r_[phases, 0, 0]
                                                           ).astype(np.float32)
     tex = np.sin(arg[..., :n_waves]).mean(axis=-1) * np.float32(1.7)
-    vmask = (np.abs(np.sin(arg[..., n_waves:]).sum(axis=-1)) < 0.05) if vessel else None
+    vmask = (np.abs(np.sin(arg[..., n_waves:]).sum(axis=-1)) < width) if vessel else None
     return tex, vmask
 
 
@@ -178,8 +192,9 @@ def randomise_image(rgb: NDArray[np.uint8], depth_mm: NDArray, ct_T_cam: NDArray
     img = rgb.astype(np.float32) * np.float32(1 / 255)
     tex, vmask = _texture(rng, cfg, depth_mm, rays_z1, ct_T_cam)
     img *= (1.0 + np.float32(_u(rng, cfg.texture_contrast)) * tex)[..., None]
+    darkness = _u(rng, cfg.vessel_darkness)
     if vmask is not None:
-        img[vmask] *= np.array([0.9, 0.65, 0.7], dtype=np.float32)
+        img[vmask] *= (1.0 - darkness * np.array([0.3, 1.0, 0.9])).astype(np.float32)
     if not lens.is_identity:
         mx, my = lens.source_maps()
         img = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -248,6 +248,27 @@ def test_appearance_changes_the_image_not_the_pose(bifurcation):
     assert plain.branch_id_at_center in (0, 1, 2)
 
 
+
+def test_mottling_follows_the_drawn_wavelength(bifurcation):
+    """Sub-millimetre mottling (as on real mucosa and the simulator camera) is in the training
+    range, and a finer wavelength puts more detail into the image than a coarse one."""
+    scene, _ = bifurcation
+    assert AppearanceConfig().texture_wavelength_mm[0] < 0.8
+    quiet = dict(texture_contrast=(0.3, 0.3), vessel_probability=0.0, blur_probability=0.0,
+                 motion_blur_probability=0.0, noise_sigma=(0.0, 0.0), shot_noise=(0.0, 0.0),
+                 jpeg_probability=0.0, lens_k1=(0.0, 0.0))
+
+    def detail(lam):
+        cfg = DatasetConfig(camera=CAM, appearance=AppearanceConfig(
+            texture_wavelength_mm=(lam, lam), **quiet))
+        gen = FrameGenerator(scene, cfg)
+        grey = [gen.frame(3, k).image.astype(float).mean(axis=-1) for k in range(4)]
+        return np.mean([np.abs(np.diff(g, axis=1)).mean() for g in grey])
+
+    assert detail(0.7) > 2.0 * detail(8.0)
+    with pytest.raises(ValueError, match="texture_wavelength_mm"):
+        AppearanceConfig(texture_wavelength_mm=(0.0, 2.0))
+
 def test_manifest_round_trip_and_a_corrupted_shard(bifurcation, tmp_path):
     scene, _ = bifurcation
     calls = []
