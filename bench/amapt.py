@@ -19,6 +19,11 @@ the ablation for as many optimizer steps as that one made.
 Acceptance (issue 6): isVis F1 >= 0.90, subVis F1 >= 0.85, position median <= 3 mm,
 orientation median <= 10 deg, >= 15 frames/s on the 2-core CPU.
 
+``--gap PLAN_DIR`` also scores the first model on the same poses shown three more ways: by the
+training renderer on the plan's mesh (its own look), by the camera on the plan's mesh without
+its mottling, and by the camera on the plan's mesh. From one to the next, one difference to
+the benchmark's frames is added: the camera's look, its texture, the true anatomy.
+
 Labels use the pinhole field of view; the simulated camera's barrel distortion shows a little
 more near the corners, so an airway seen only there counts as not visible.
 """
@@ -34,10 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
-from app.devices.sim.camera import SimCameraCore
+from app.devices.sim.camera import CameraAppearance, SimCameraCore
 from app.devices.sim.world import anatomy_from_phantom
 from app.pipeline.amapt.dataset import (
     DatasetConfig,
+    FrameGenerator,
     LabelMaker,
     LumenScene,
     PoseConfig,
@@ -55,6 +61,7 @@ OUT = Path(__file__).resolve().parent / "out"
 SIM_CAMERA = CameraModel(224, 224, math.radians(60))  # the simulator's default camera
 #: Held-out poses in the airways the traversal drives: generations 0-3 only.
 MAIN_AIRWAYS = PoseConfig(generation_weights=(1.0, 1.0, 1.0, 1.0), deeper_weight=0.0)
+LABEL_KEYS = ("is_vis", "sub_vis", "position_mm", "direction")
 
 
 def _phantom():
@@ -64,32 +71,78 @@ def _phantom():
     return truth, anatomy_from_phantom(truth).mesh
 
 
-def held_out_frames(n: int, seed: int, tree=None) -> dict:
+def held_out_poses(n: int, seed: int, tree, signed_distance) -> list:
+    """``n`` camera poses inside the generation 0-3 airways of ``tree``, kept inside the
+    lumen by ``signed_distance`` (the true anatomy's)."""
+    return [sample_pose(tree, np.random.default_rng([seed, 2, k]), MAIN_AIRWAYS,
+                        signed_distance=signed_distance) for k in range(n)]
+
+
+def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
+                    appearance: CameraAppearance | None = None) -> dict:
     """``n`` simulated-camera frames at held-out poses and their labels.
 
     ``tree`` gives the airway ids to label with (a plan's tree: the ids a plan-trained model
-    uses); default the phantom's true tree. The camera always sees the true anatomy.
+    uses); default the phantom's true tree. The camera sees the true anatomy unless ``mesh``
+    (vertices, faces) replaces it; ``appearance`` replaces the camera's default look. The
+    poses depend only on ``n``, ``seed`` and ``tree``.
     """
-    truth, mesh = _phantom()
+    truth, true_mesh = _phantom()
     tree = tree or truth.tree
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    sdf = mesh_signed_distance(v, f)
-    sim = SimCameraCore(v, f, np.random.default_rng([seed, 1]), camera=SIM_CAMERA)
+    tv, tf = np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces)
+    poses = held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf))
+    v, f = (tv, tf) if mesh is None else mesh
+    sim = SimCameraCore(v, f, np.random.default_rng([seed, 1]), camera=SIM_CAMERA,
+                        appearance=appearance)
     virtual = EndoscopeRenderer(v, f, camera=SIM_CAMERA)
     labeler = LabelMaker(tree, SIM_CAMERA)
-    keys = ("is_vis", "sub_vis", "position_mm", "direction")
-    out: dict[str, list] = {k: [] for k in ("images", *keys)}
-    for k in range(n):
-        pose = sample_pose(tree, np.random.default_rng([seed, 2, k]), MAIN_AIRWAYS,
-                           signed_distance=sdf)
+    out: dict[str, list] = {k: [] for k in ("images", *LABEL_KEYS)}
+    for k, pose in enumerate(poses):
         out["images"].append(sim.render(pose.ct_T_cam, t_s=k / 30.0))
         lab = labeler(pose.ct_T_cam, virtual.render(pose.ct_T_cam).depth_mm)
-        for key in keys:
+        for key in LABEL_KEYS:
             out[key].append(getattr(lab, key))
-    arrays = {k: np.stack(a) for k, a in out.items()}
-    exists = np.arange(labeler.max_airways) < len(tree)
+    return _with_eval_airways({k: np.stack(a) for k, a in out.items()}, tree,
+                              labeler.max_airways)
+
+
+def training_renderer_frames(n: int, seed: int, plan_dir: Path) -> dict:
+    """The held-out poses as the training renderer draws them on the plan's mesh (its own
+    randomised look and lens), labelled the way training frames are."""
+    scene = LumenScene.from_plan(plan_dir)
+    truth, true_mesh = _phantom()
+    sdf = mesh_signed_distance(np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces))
+    gen = FrameGenerator(scene, DatasetConfig(camera=SIM_CAMERA))
+    frames = [gen.render_at(pose, np.random.default_rng([seed, 3, k]))
+              for k, pose in enumerate(held_out_poses(n, seed, scene.tree, sdf))]
+    data = {"images": np.stack([fr.image for fr in frames])}
+    for key in LABEL_KEYS:
+        data[key] = np.stack([getattr(fr.labels, key) for fr in frames])
+    return _with_eval_airways(data, scene.tree, gen.config.max_airways)
+
+
+def _with_eval_airways(arrays: dict, tree, max_airways: int) -> dict:
+    exists = np.arange(max_airways) < len(tree)
     arrays["airways"] = eval_airway_mask(exists, tree, max_generation=3)
     return arrays
+
+
+def domain_gap(model: Path, n: int, seed: int, plan_dir: Path) -> list[dict]:
+    """One model on the same held-out poses shown four ways, from the training renderer to
+    the benchmark's camera: where between them the scores are lost."""
+    from app.pipeline.plan import load_plan
+
+    tree = LumenScene.from_plan(plan_dir).tree
+    lumen = load_plan(plan_dir).lumen_mesh
+    planned = (np.asarray(lumen.vertices), np.asarray(lumen.faces))
+    ways = {
+        "training renderer, planned mesh": lambda: training_renderer_frames(n, seed, plan_dir),
+        "camera without mottling, planned mesh": lambda: held_out_frames(
+            n, seed, tree, mesh=planned, appearance=CameraAppearance(texture_contrast=0.0)),
+        "camera, planned mesh": lambda: held_out_frames(n, seed, tree, mesh=planned),
+        "camera, true anatomy (the benchmark)": lambda: held_out_frames(n, seed, tree),
+    }
+    return [{"variant": name, **evaluate(model, make())} for name, make in ways.items()]
 
 
 def evaluate(model_path: Path, data: dict) -> dict:
@@ -163,6 +216,10 @@ def main() -> None:
                          "the phantom's true tree)")
     ap.add_argument("--n", type=int, default=300, help="held-out frames (300)")
     ap.add_argument("--seed", type=int, default=2024, help="held-out pose seed (2024)")
+    ap.add_argument("--gap", type=Path, metavar="PLAN_DIR",
+                    help="also score --model on the same poses drawn by the training renderer "
+                         "and by the camera on this plan's mesh, with and without its mottling "
+                         "(where the held-out scores are lost; uses the plan's airway ids)")
     ap.add_argument("--train", action="store_true", help="make both models first")
     ap.add_argument("--work", type=Path, default=cache_root() / "amapt_bench",
                     help="folder for --train's data set and models")
@@ -182,6 +239,8 @@ def main() -> None:
         raise SystemExit("no model: pass --model / --ablation, or --train")
     t0 = time.perf_counter()
     tree = None
+    if args.tree is None and args.gap is not None:
+        args.tree = args.gap / "tree.json"
     if args.tree is not None:
         from app.pipeline.airway_tree import AirwayTree
 
@@ -197,6 +256,13 @@ def main() -> None:
                    zip(HEADERS, COLUMNS, strict=True)))
     for r in rows:
         print(" ".join(fmt.format(r[c]) for c, fmt in COLUMNS))
+    gap = []
+    if args.gap is not None:
+        gap = domain_gap(Path(models.get("kl") or next(iter(models.values()))), args.n,
+                         args.seed, args.gap)
+        print("domain gap (same poses, the first model):")
+        for r in gap:
+            print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[1:5]))
     OUT.mkdir(exist_ok=True)
     report = {"held_out": {"n_frames": args.n, "seed": args.seed, "camera": "SimCameraCore "
                            "224 x 224 px, 60 deg", "poses": "inside generations 0-3",
@@ -205,7 +271,7 @@ def main() -> None:
               "acceptance": {"is_vis_f1": 0.90, "sub_vis_f1": 0.85,
                              "position_error_median_mm": 3.0,
                              "orientation_error_median_deg": 10.0, "inference_fps": 15.0},
-              "rows": rows}
+              "rows": rows, "domain_gap": gap}
     (OUT / "amapt.json").write_text(json.dumps(report, indent=1))
     print(f"wrote {OUT / 'amapt.json'}")
 

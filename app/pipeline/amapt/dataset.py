@@ -218,6 +218,12 @@ class FrameGenerator:
         rng = np.random.default_rng([int(seed), int(index)])
         pose = sample_pose(self.scene.tree, rng, cfg.poses, signed_distance=self._sdf,
                            weights=self._weights)
+        return self.render_at(pose, rng)
+
+    def render_at(self, pose: SampledPose, rng: np.random.Generator) -> DatasetFrame:
+        """The frame at a given pose, its appearance drawn from ``rng`` (``frame`` after the
+        pose draw; benchmarks use it to show other poses the way training frames look)."""
+        cfg = self.config
         app = cfg.appearance
         k1 = float(rng.uniform(*app.lens_k1)) if app.enabled else 0.0
         lens = LensDistortion(cfg.camera, k1)
