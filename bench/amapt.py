@@ -31,6 +31,7 @@ more near the corners, so an airway seen only there counts as not visible.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -64,6 +65,7 @@ MAIN_AIRWAYS = PoseConfig(generation_weights=(1.0, 1.0, 1.0, 1.0), deeper_weight
 LABEL_KEYS = ("is_vis", "sub_vis", "position_mm", "direction")
 
 
+@functools.cache
 def _phantom():
     """The default phantom's truth (the tree does not depend on the voxel size) and the
     simulator's mesh of it."""
@@ -106,10 +108,9 @@ def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
                               labeler.max_airways)
 
 
-def training_renderer_frames(n: int, seed: int, plan_dir: Path) -> dict:
-    """The held-out poses as the training renderer draws them on the plan's mesh (its own
+def training_renderer_frames(n: int, seed: int, scene: LumenScene) -> dict:
+    """The held-out poses as the training renderer draws them on ``scene`` (a plan's: its own
     randomised look and lens), labelled the way training frames are."""
-    scene = LumenScene.from_plan(plan_dir)
     truth, true_mesh = _phantom()
     sdf = mesh_signed_distance(np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces))
     gen = FrameGenerator(scene, DatasetConfig(camera=SIM_CAMERA))
@@ -130,13 +131,10 @@ def _with_eval_airways(arrays: dict, tree, max_airways: int) -> dict:
 def domain_gap(model: Path, n: int, seed: int, plan_dir: Path) -> list[dict]:
     """One model on the same held-out poses shown four ways, from the training renderer to
     the benchmark's camera: where between them the scores are lost."""
-    from app.pipeline.plan import load_plan
-
-    tree = LumenScene.from_plan(plan_dir).tree
-    lumen = load_plan(plan_dir).lumen_mesh
-    planned = (np.asarray(lumen.vertices), np.asarray(lumen.faces))
+    scene = LumenScene.from_plan(plan_dir)
+    tree, planned = scene.tree, (scene.vertices_ct, scene.faces)
     ways = {
-        "training renderer, planned mesh": lambda: training_renderer_frames(n, seed, plan_dir),
+        "training renderer, planned mesh": lambda: training_renderer_frames(n, seed, scene),
         "camera without mottling, planned mesh": lambda: held_out_frames(
             n, seed, tree, mesh=planned, appearance=CameraAppearance(texture_contrast=0.0)),
         "camera, planned mesh": lambda: held_out_frames(n, seed, tree, mesh=planned),

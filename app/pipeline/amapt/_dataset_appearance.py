@@ -77,11 +77,11 @@ class AppearanceConfig:
     jpeg_probability: float = 0.3
     jpeg_quality: tuple[int, int] = (55, 95)
 
-
     def __post_init__(self) -> None:
         if not 0 < self.texture_wavelength_mm[0] <= self.texture_wavelength_mm[1]:
             raise ValueError("texture_wavelength_mm must be an increasing range of positive "
                              f"lengths, got {self.texture_wavelength_mm}")
+
 
 def _u(rng: np.random.Generator, r: Range) -> float:
     return float(rng.uniform(r[0], r[1]))

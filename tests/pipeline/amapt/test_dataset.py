@@ -248,7 +248,6 @@ def test_appearance_changes_the_image_not_the_pose(bifurcation):
     assert plain.branch_id_at_center in (0, 1, 2)
 
 
-
 def test_mottling_follows_the_drawn_wavelength(bifurcation):
     """Sub-millimetre mottling (as on real mucosa and the simulator camera) is in the training
     range, and a finer wavelength puts more detail into the image than a coarse one."""
@@ -268,6 +267,7 @@ def test_mottling_follows_the_drawn_wavelength(bifurcation):
     assert detail(0.7) > 2.0 * detail(8.0)
     with pytest.raises(ValueError, match="texture_wavelength_mm"):
         AppearanceConfig(texture_wavelength_mm=(0.0, 2.0))
+
 
 def test_manifest_round_trip_and_a_corrupted_shard(bifurcation, tmp_path):
     scene, _ = bifurcation
