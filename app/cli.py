@@ -256,12 +256,14 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         DatasetConfig,
         LumenScene,
         PoseConfig,
+        ShapeConfig,
         generate_dataset,
         open_dataset,
     )
     from app.pipeline.render import CameraModel
 
     config = DatasetConfig(
+        shape=ShapeConfig(enabled=not args.no_reshape),
         camera=CameraModel(args.size, args.size, math.radians(args.fov)),
         frames_per_shard=args.shard_size,
         poses=dataclasses.replace(PoseConfig(), retrograde_fraction=args.retrograde),
@@ -602,6 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of views looking proximally (default 0)")
     p.add_argument("--no-augment", action="store_true",
                    help="plain renderer appearance (no domain randomisation, no lens distortion)")
+    p.add_argument("--no-reshape", action="store_true",
+                   help="every frame from the plan's own mesh (by default each 64 frames come "
+                        "from a smoothly reshaped copy of mesh and tree)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted dataset in OUT (same plan, seed and options)")
     p.add_argument("--overwrite", action="store_true",

@@ -81,6 +81,7 @@ from app.pipeline.amapt._dataset_geometry import (
     camera_pose,
     sample_pose,
 )
+from app.pipeline.amapt._dataset_shape import ShapeConfig, draw_reshape, reshape_tree
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 from app.pipeline.render import CameraModel, EndoscopeRenderer, label_faces_by_branch
 
@@ -101,10 +102,12 @@ __all__ = [
     "LumenScene",
     "PoseConfig",
     "SampledPose",
+    "ShapeConfig",
     "camera_pose",
     "generate_dataset",
     "mesh_signed_distance",
     "open_dataset",
+    "reshaped_scene",
     "sample_pose",
     "tree_sha256",
 ]
@@ -130,6 +133,9 @@ class DatasetConfig:
     #: Phong shading (interpolated vertex normals): a network then does not learn the facets of
     #: the planned mesh, which the camera's view of the real (or simulated) airway does not have
     smooth_shading: bool = True
+    #: frames are drawn from smoothly reshaped copies of the plan (mesh and tree together), so a
+    #: network learns the airways' layout rather than one segmentation's exact shape
+    shape: ShapeConfig = field(default_factory=ShapeConfig)
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_airways <= 4096:
@@ -142,7 +148,8 @@ class DatasetConfig:
         return json.loads(json.dumps({"frames_per_shard": self.frames_per_shard,
                                       "poses": asdict(self.poses), "labels": asdict(self.labels),
                                       "appearance": asdict(self.appearance),
-                                      "smooth_shading": self.smooth_shading}))
+                                      "smooth_shading": self.smooth_shading,
+                                      "shape": asdict(self.shape)}))
 
 
 def tree_sha256(tree: AirwayTree) -> str:
@@ -195,42 +202,82 @@ class DatasetFrame:
     lens_k1: float
 
 
+class _SceneTools:
+    """The renderer, signed distance, labeller and pose weights of one scene."""
+
+    def __init__(self, scene: LumenScene, cfg: DatasetConfig) -> None:
+        v, f = np.asarray(scene.vertices_ct), np.asarray(scene.faces)
+        self.scene = scene
+        self.renderer = EndoscopeRenderer(
+            v, f, camera=cfg.camera, face_branch_ids=label_faces_by_branch(v, f, scene.tree),
+            smooth=cfg.smooth_shading)
+        self.base_shading = self.renderer.shading
+        self.sdf = mesh_signed_distance(v, f)
+        self.labels = LabelMaker(scene.tree, cfg.camera, cfg.labels, max_airways=cfg.max_airways)
+        self.weights = branch_weights(scene.tree, cfg.poses, cfg.max_airways)
+
+
+def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
+    """Reshaped copy ``key`` of ``scene`` for the dataset with ``seed`` (the plan's own scene
+    when reshaping is off): mesh vertices and tree through one smooth map."""
+    if not config.enabled:
+        return scene
+    rng = np.random.default_rng([int(seed), int(key), 0x5A7E])
+    centre = np.concatenate([b.points for b in scene.tree.branches]).mean(axis=0)
+    f = draw_reshape(rng, config, centre)
+    return LumenScene(reshape_tree(scene.tree, f), f(scene.vertices_ct),
+                      np.asarray(scene.faces), scene.source)
+
+
 class FrameGenerator:
-    """Renders and labels frames of one scene (builds the ray-casting structures once)."""
+    """Renders and labels frames of one scene (builds the ray-casting structures once per
+    scene shape: the plan's own, and with reshaping on one per ``frames_per_shape`` frames)."""
 
     def __init__(self, scene: LumenScene, config: DatasetConfig | None = None) -> None:
         self.scene = scene
         self.config = cfg = config or DatasetConfig()
-        v, f = np.asarray(scene.vertices_ct), np.asarray(scene.faces)
-        self._renderer = EndoscopeRenderer(
-            v, f, camera=cfg.camera, face_branch_ids=label_faces_by_branch(v, f, scene.tree),
-            smooth=cfg.smooth_shading)
-        self._base_shading = self._renderer.shading
-        self._sdf = mesh_signed_distance(v, f)
-        self._labels = LabelMaker(scene.tree, cfg.camera, cfg.labels, max_airways=cfg.max_airways)
-        self._weights = branch_weights(scene.tree, cfg.poses, cfg.max_airways)
+        self._plan_tools = _SceneTools(scene, cfg)
+        self._shape_key: tuple[int, int] | None = None
+        self._shape_tools = self._plan_tools
         rays = cfg.camera.ray_directions()
         self._rays_z1 = (rays / rays[..., 2:]).astype(np.float32)
+
+    def _tools_for(self, seed: int, index: int) -> _SceneTools:
+        shape = self.config.shape
+        if not shape.enabled:
+            return self._plan_tools
+        key = (int(seed), int(index) // shape.frames_per_shape)
+        if key != self._shape_key:
+            self._shape_tools = _SceneTools(reshaped_scene(self.scene, shape, *key), self.config)
+            self._shape_key = key
+        return self._shape_tools
 
     def frame(self, seed: int, index: int) -> DatasetFrame:
         """Frame ``index`` of the dataset with ``seed`` (depends on nothing else)."""
         cfg = self.config
+        tools = self._tools_for(seed, index)
         rng = np.random.default_rng([int(seed), int(index)])
-        pose = sample_pose(self.scene.tree, rng, cfg.poses, signed_distance=self._sdf,
-                           weights=self._weights)
-        return self.render_at(pose, rng)
+        pose = sample_pose(tools.scene.tree, rng, cfg.poses, signed_distance=tools.sdf,
+                           weights=tools.weights)
+        return self._render(tools, pose, rng)
 
     def render_at(self, pose: SampledPose, rng: np.random.Generator) -> DatasetFrame:
-        """The frame at a given pose, its appearance drawn from ``rng`` (``frame`` after the
-        pose draw; benchmarks use it to show other poses the way training frames look)."""
+        """The frame of the plan's own scene at a given pose, its appearance drawn from ``rng``
+        (``frame`` after the pose draw; benchmarks use it to show other poses the way training
+        frames look)."""
+        return self._render(self._plan_tools, pose, rng)
+
+    def _render(self, tools: _SceneTools, pose: SampledPose,
+                rng: np.random.Generator) -> DatasetFrame:
         cfg = self.config
         app = cfg.appearance
         k1 = float(rng.uniform(*app.lens_k1)) if app.enabled else 0.0
         lens = LensDistortion(cfg.camera, k1)
-        self._renderer.shading = (draw_shading(rng, app, self._base_shading) if app.enabled
-                                  else self._base_shading)
-        res = self._renderer.render(pose.ct_T_cam)
-        labels = self._labels(pose.ct_T_cam, res.depth_mm, lens)
+        renderer = tools.renderer
+        renderer.shading = (draw_shading(rng, app, tools.base_shading) if app.enabled
+                            else tools.base_shading)
+        res = renderer.render(pose.ct_T_cam)
+        labels = tools.labels(pose.ct_T_cam, res.depth_mm, lens)
         image = res.rgb
         if app.enabled:
             image = randomise_image(res.rgb, res.depth_mm, pose.ct_T_cam, rng, app,

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
+from app.pipeline.amapt._dataset_shape import draw_reshape
 from app.pipeline.amapt.dataset import (
     AppearanceConfig,
     DatasetConfig,
@@ -20,10 +21,12 @@ from app.pipeline.amapt.dataset import (
     LensDistortion,
     LumenScene,
     PoseConfig,
+    ShapeConfig,
     camera_pose,
     generate_dataset,
     mesh_signed_distance,
     open_dataset,
+    reshaped_scene,
     sample_pose,
 )
 from app.pipeline.render import CameraModel, EndoscopeRenderer
@@ -376,3 +379,54 @@ def test_a_stopped_parallel_run_keeps_its_complete_shards(bifurcation, tmp_path)
     done = generate_dataset(scene, tmp_path / "s", 6, seed=7, config=cfg, resume=True,
                             workers=2)
     assert len(done) == 6
+
+
+# --- reshaped scenes ---------------------------------------------------------------------------
+def test_reshaping_maps_mesh_and_tree_together(bifurcation):
+    """A reshaped copy moves the mesh and the centerline through one smooth map: the tangents
+    stay the polyline's, the radii scale, nothing folds, and the centerline stays inside the
+    reshaped lumen as far from its wall as before (within the map's strain)."""
+    scene, _ = bifurcation
+    cfg = ShapeConfig(displacement_mm=2.0, wavelength_mm=(15.0, 40.0), scale=(0.9, 1.1))
+    moved = reshaped_scene(scene, cfg, seed=4, key=0)
+    assert moved.faces is scene.faces or np.array_equal(moved.faces, scene.faces)
+    d = np.linalg.norm(moved.vertices_ct - scene.vertices_ct, axis=1)
+    assert 0.3 < np.median(d) < 8.0
+    f = draw_reshape(np.random.default_rng(1), cfg, np.zeros(3))
+    pts = np.random.default_rng(2).uniform(-30, 30, size=(500, 3))
+    jac = np.stack([f.push_vectors(pts, np.tile(e, (len(pts), 1))) for e in np.eye(3)], -1)
+    assert np.linalg.det(jac).min() > 0.3  # one-to-one with margin
+    eps = 1e-4  # the Jacobian is the map's derivative
+    np.testing.assert_allclose((f(pts + eps * np.eye(3)[0]) - f(pts)) / eps, jac[..., 0],
+                               atol=1e-5)
+    for b0, b1 in zip(scene.tree.branches, moved.tree.branches, strict=True):
+        chord = np.diff(b1.points, axis=0)
+        chord /= np.linalg.norm(chord, axis=1, keepdims=True)
+        assert np.min(np.sum(chord * b1.tangents[:-1], axis=1)) > 0.99
+        np.testing.assert_allclose(b1.radii / b0.radii, b1.radii[0] / b0.radii[0])
+    sdf0 = mesh_signed_distance(scene.vertices_ct, scene.faces)
+    sdf1 = mesh_signed_distance(moved.vertices_ct, moved.faces)
+    axis0 = np.concatenate([b.points for b in scene.tree.branches])
+    axis1 = np.concatenate([b.points for b in moved.tree.branches])
+    assert sdf1(axis1).max() < 0
+    np.testing.assert_allclose(sdf1(axis1), sdf0(axis0), atol=1.5)
+
+
+def test_reshaped_frames_are_deterministic_and_change_every_shape_group(bifurcation):
+    scene, _ = bifurcation
+    cfg = replace(_small(), shape=ShapeConfig(frames_per_shape=2))
+    a, b = FrameGenerator(scene, cfg), FrameGenerator(scene, cfg)
+    for k in (3, 0, 1, 5):  # any order: frame k depends on the seed and k alone
+        np.testing.assert_array_equal(a.frame(7, k).image, b.frame(7, k).image)
+    plain = FrameGenerator(scene, replace(cfg, shape=ShapeConfig(enabled=False)))
+    assert reshaped_scene(scene, ShapeConfig(enabled=False), 7, 0) is scene
+    same_pose = [a.frame(7, k).pose.ct_T_cam for k in range(4)]
+    plain_pose = [plain.frame(7, k).pose.ct_T_cam for k in range(4)]
+    for p, q in zip(same_pose, plain_pose, strict=True):
+        assert not np.allclose(p, q)  # poses are drawn in the reshaped lumen
+    m0 = reshaped_scene(scene, cfg.shape, 7, 0).vertices_ct
+    m1 = reshaped_scene(scene, cfg.shape, 7, 1).vertices_ct
+    assert not np.allclose(m0, m1)
+    np.testing.assert_array_equal(m0, reshaped_scene(scene, cfg.shape, 7, 0).vertices_ct)
+    with pytest.raises(ValueError, match="scale"):
+        ShapeConfig(scale=(0.2, 1.0))
