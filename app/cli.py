@@ -605,7 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-augment", action="store_true",
                    help="plain renderer appearance (no domain randomisation, no lens distortion)")
     p.add_argument("--no-reshape", action="store_true",
-                   help="every frame from the plan's own mesh (by default each 64 frames come "
+                   help="every frame from the plan's own mesh (by default each 128 frames come "
                         "from a smoothly reshaped copy of mesh and tree)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted dataset in OUT (same plan, seed and options)")

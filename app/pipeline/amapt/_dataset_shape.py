@@ -6,27 +6,41 @@ Training frames can therefore be drawn from reshaped copies of the scene: the me
 centerline tree go through the same smooth map, so every label stays consistent with the image.
 
 The map is ``x' = c + S (x - c) + sum_k a_k sin(2 pi w_k . x + phi_k)``: an axis-aligned scale
-``S`` about the scene's centre ``c`` and a few sinusoidal displacement modes of random direction,
-wavelength and phase. Tangents follow the map's Jacobian; radii the scale's geometric mean. The
-modes' amplitudes are capped so the Jacobian stays close to the identity (the map folds
-nothing: a tube stays a tube and branches keep their order).
+``S`` about the scene's centre ``c`` and sinusoidal displacement modes of random direction,
+wavelength and phase in two groups: long *bends* that curve and stretch whole airways, and short
+*wall* modes that move the small bumps of a segmented surface (the patient's wall has other
+bumps than the segmentation's). Tangents follow the map's Jacobian; radii the scale's geometric
+mean. The amplitudes shrink until the Jacobian's determinant is at least ``min_jacobian`` on
+the scene's points, so the map folds nothing there.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from app.pipeline.airway_tree import AirwayTree
 
-__all__ = ["ShapeConfig", "SmoothReshape", "draw_reshape", "reshape_tree"]
+__all__ = ["ModeGroup", "ShapeConfig", "SmoothReshape", "draw_reshape", "reshape_tree"]
 
-#: Largest sum of the modes' peak strain (|a| * 2 pi / wavelength): the Jacobian's deviation from
-#: ``S`` never exceeds it, so the map stays one-to-one with margin.
-_MAX_STRAIN = 0.35
+@dataclass(frozen=True)
+class ModeGroup:
+    """Sinusoidal displacement modes: ``modes`` of them, wavelengths log-uniform in
+    ``wavelength_mm``, peak amplitudes equal, giving ``displacement_mm`` RMS together."""
+
+    displacement_mm: float
+    wavelength_mm: tuple[float, float]
+    modes: int
+
+    def __post_init__(self) -> None:
+        if self.displacement_mm < 0 or self.modes < 0:
+            raise ValueError("displacement_mm and modes must be >= 0")
+        lo, hi = self.wavelength_mm
+        if not 0 < lo <= hi:
+            raise ValueError(f"wavelength_mm must be 0 < low <= high, got {self.wavelength_mm}")
 
 
 @dataclass(frozen=True)
@@ -39,35 +53,33 @@ class ShapeConfig:
         Off: every frame shows the plan's own mesh.
     frames_per_shape : int
         Consecutive frames (``index // frames_per_shape``) share one reshaped scene; building
-        its ray-casting structures costs about as much as rendering a few dozen frames.
-    displacement_mm : float
-        Root-mean-square displacement of the modes together (before the strain cap).
-    wavelength_mm : (float, float)
-        Range of the modes' wavelengths (log-uniform): long against the airways' diameters,
-        so the map bends and stretches airways rather than denting their walls.
-    modes : int
+        its ray-casting structures costs about as much as rendering a few frames.
     scale : (float, float)
         Range of each axis's scale factor about the scene's centre (uniform).
+    bends : ModeGroup
+        Long modes (against the airways' diameters): they bend and stretch airways.
+    wall : ModeGroup
+        Short modes of a fraction of a millimetre: the wall's small bumps move (the planned
+        surface lies within about 0.4 mm of the truth at 90 % of its vertices on the phantom).
+    min_jacobian : float
+        Smallest determinant of the map's Jacobian allowed on the scene's points.
     """
 
     enabled: bool = True
-    frames_per_shape: int = 64
-    displacement_mm: float = 2.0
-    wavelength_mm: tuple[float, float] = (30.0, 120.0)
-    modes: int = 6
+    frames_per_shape: int = 128
     scale: tuple[float, float] = (0.95, 1.05)
+    bends: ModeGroup = field(default_factory=lambda: ModeGroup(2.0, (30.0, 120.0), 6))
+    wall: ModeGroup = field(default_factory=lambda: ModeGroup(0.4, (4.0, 12.0), 8))
+    min_jacobian: float = 0.5
 
     def __post_init__(self) -> None:
         if self.frames_per_shape < 1:
             raise ValueError(f"frames_per_shape must be >= 1, got {self.frames_per_shape}")
-        if self.displacement_mm < 0 or self.modes < 0:
-            raise ValueError("displacement_mm and modes must be >= 0")
-        lo, hi = self.wavelength_mm
-        if not 0 < lo <= hi:
-            raise ValueError(f"wavelength_mm must be 0 < low <= high, got {self.wavelength_mm}")
         s_lo, s_hi = self.scale
         if not 0.5 <= s_lo <= s_hi <= 2.0:
             raise ValueError(f"scale must be 0.5 <= low <= high <= 2, got {self.scale}")
+        if not 0 < self.min_jacobian < s_lo ** 3:
+            raise ValueError(f"min_jacobian must be in (0, scale low^3), got {self.min_jacobian}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,32 +106,54 @@ class SmoothReshape:
         rate = 2 * math.pi * (v @ self.wave_vectors.T) * np.cos(arg)  # (N, K)
         return v * self.scale + rate @ self.amplitudes
 
+    def jacobian(self, points: NDArray) -> NDArray[np.float64]:
+        """(N, 3, 3) Jacobians at (N, 3) points."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        cos = np.cos(2 * math.pi * p @ self.wave_vectors.T + self.phases)  # (N, K)
+        rates = 2 * math.pi * self.wave_vectors  # (K, 3): d arg_k / dx
+        jac = np.einsum("nk,ki,kj->nij", cos, self.amplitudes, rates)
+        return jac + np.diag(self.scale)
+
+    def min_jacobian(self, points: NDArray) -> float:
+        """Smallest Jacobian determinant at (N, 3) points."""
+        return float(np.linalg.det(self.jacobian(points)).min())
+
     @property
     def radius_factor(self) -> float:
         """How radii scale: the geometric mean of the axis scales."""
         return float(np.prod(self.scale) ** (1.0 / 3.0))
 
 
-def draw_reshape(rng: np.random.Generator, config: ShapeConfig,
-                 centre: NDArray) -> SmoothReshape:
-    """A random map drawn from ``config`` about ``centre`` (identity when disabled)."""
-    k = config.modes if config.enabled else 0
-    scale = (rng.uniform(*config.scale, size=3) if config.enabled else np.ones(3))
-    lo, hi = config.wavelength_mm
+def _draw_modes(rng: np.random.Generator, group: ModeGroup
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    k = group.modes
+    lo, hi = group.wavelength_mm
     wavelength = np.exp(rng.uniform(math.log(lo), math.log(hi), size=k))
     dirs = rng.normal(size=(k, 3))
     dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
-    amp_dirs = rng.normal(size=(k, 3))
-    amp_dirs /= np.maximum(np.linalg.norm(amp_dirs, axis=1, keepdims=True), 1e-12)
-    # each mode's sine has mean square 1/2: k modes of peak a give an RMS of a * sqrt(k / 2)
-    peak = config.displacement_mm / math.sqrt(k / 2) if k else 0.0
-    amplitudes = amp_dirs * peak
-    strain = float(np.sum(peak * 2 * math.pi / wavelength)) if k else 0.0
-    if strain > _MAX_STRAIN:
-        amplitudes *= _MAX_STRAIN / strain
-    return SmoothReshape(np.asarray(centre, dtype=np.float64).reshape(3), scale,
-                         dirs / wavelength[:, None] if k else np.zeros((0, 3)), amplitudes,
-                         rng.uniform(0, 2 * math.pi, size=k))
+    amp = rng.normal(size=(k, 3))
+    amp /= np.maximum(np.linalg.norm(amp, axis=1, keepdims=True), 1e-12)
+    # a sine has mean square 1/2: k modes of peak a give an RMS of a * sqrt(k / 2)
+    peak = group.displacement_mm / math.sqrt(k / 2) if k else 0.0
+    return dirs / wavelength[:, None], amp * peak
+
+
+def draw_reshape(rng: np.random.Generator, config: ShapeConfig, centre: NDArray,
+                 points: NDArray | None = None) -> SmoothReshape:
+    """A random map drawn from ``config`` about ``centre``; its modes shrink (by 0.7 at a
+    time) until the Jacobian's determinant is at least ``config.min_jacobian`` at ``points``."""
+    scale = rng.uniform(*config.scale, size=3)
+    w1, a1 = _draw_modes(rng, config.bends)
+    w2, a2 = _draw_modes(rng, config.wall)
+    waves, amps = np.concatenate([w1, w2]), np.concatenate([a1, a2])
+    phases = rng.uniform(0, 2 * math.pi, size=len(waves))
+    centre = np.asarray(centre, dtype=np.float64).reshape(3)
+    f = SmoothReshape(centre, scale, waves, amps, phases)
+    if points is not None and len(waves):
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        while f.min_jacobian(p) < config.min_jacobian:
+            f = SmoothReshape(centre, scale, waves, f.amplitudes * 0.7, phases)
+    return f
 
 
 def reshape_tree(tree: AirwayTree, f: SmoothReshape) -> AirwayTree:

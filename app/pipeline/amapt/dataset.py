@@ -223,8 +223,9 @@ def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) 
     if not config.enabled:
         return scene
     rng = np.random.default_rng([int(seed), int(key), 0x5A7E])
-    centre = np.concatenate([b.points for b in scene.tree.branches]).mean(axis=0)
-    f = draw_reshape(rng, config, centre)
+    axis = np.concatenate([b.points for b in scene.tree.branches])
+    f = draw_reshape(rng, config, axis.mean(axis=0),
+                     points=np.concatenate([axis, np.asarray(scene.vertices_ct)]))
     return LumenScene(reshape_tree(scene.tree, f), f(scene.vertices_ct),
                       np.asarray(scene.faces), scene.source)
 

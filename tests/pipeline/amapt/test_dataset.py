@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
-from app.pipeline.amapt._dataset_shape import draw_reshape
+from app.pipeline.amapt._dataset_shape import ModeGroup, draw_reshape
 from app.pipeline.amapt.dataset import (
     AppearanceConfig,
     DatasetConfig,
@@ -387,18 +387,23 @@ def test_reshaping_maps_mesh_and_tree_together(bifurcation):
     stay the polyline's, the radii scale, nothing folds, and the centerline stays inside the
     reshaped lumen as far from its wall as before (within the map's strain)."""
     scene, _ = bifurcation
-    cfg = ShapeConfig(displacement_mm=2.0, wavelength_mm=(15.0, 40.0), scale=(0.9, 1.1))
+    cfg = ShapeConfig(scale=(0.9, 1.1), bends=ModeGroup(2.0, (15.0, 40.0), 6),
+                      wall=ModeGroup(0.5, (3.0, 8.0), 8))
     moved = reshaped_scene(scene, cfg, seed=4, key=0)
     assert moved.faces is scene.faces or np.array_equal(moved.faces, scene.faces)
     d = np.linalg.norm(moved.vertices_ct - scene.vertices_ct, axis=1)
     assert 0.3 < np.median(d) < 8.0
-    f = draw_reshape(np.random.default_rng(1), cfg, np.zeros(3))
     pts = np.random.default_rng(2).uniform(-30, 30, size=(500, 3))
+    f = draw_reshape(np.random.default_rng(1), cfg, np.zeros(3), points=pts)
     jac = np.stack([f.push_vectors(pts, np.tile(e, (len(pts), 1))) for e in np.eye(3)], -1)
-    assert np.linalg.det(jac).min() > 0.3  # one-to-one with margin
+    np.testing.assert_allclose(jac, f.jacobian(pts), atol=1e-12)
+    assert np.linalg.det(jac).min() >= cfg.min_jacobian  # folds nothing
+    wild = replace(cfg, wall=ModeGroup(3.0, (2.0, 3.0), 8))  # would fold: the modes shrink
+    assert draw_reshape(np.random.default_rng(1), wild, np.zeros(3), points=pts).min_jacobian(
+        pts) >= cfg.min_jacobian
     eps = 1e-4  # the Jacobian is the map's derivative
-    np.testing.assert_allclose((f(pts + eps * np.eye(3)[0]) - f(pts)) / eps, jac[..., 0],
-                               atol=1e-5)
+    e0 = eps * np.eye(3)[0]
+    np.testing.assert_allclose((f(pts + e0) - f(pts - e0)) / (2 * eps), jac[..., 0], atol=1e-6)
     for b0, b1 in zip(scene.tree.branches, moved.tree.branches, strict=True):
         chord = np.diff(b1.points, axis=0)
         chord /= np.linalg.norm(chord, axis=1, keepdims=True)
