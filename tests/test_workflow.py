@@ -207,7 +207,8 @@ def test_patient_training_starts_from_shipped_weights_of_the_same_network(tmp_pa
     (tmp_path / "bad.pt").write_bytes(b"not a model")
     assert SimBackend(tmp_path / "bad.pt").start_weights(same) is None
     assert SimBackend(tmp_path / "absent.pt").start_weights(same) is None
-    assert "from random weights" in SimBackend(tmp_path / "absent.pt").model_note(TRAIN_KIND)
+    no_weights = SimBackend(tmp_path / "absent.pt", progress_weights=None)
+    assert "from random weights" in no_weights.model_note(TRAIN_KIND)
     # without shipped weights, a partial run's of the same network; never another network's
     partial = save_model(AmaptModel("resnet18", 300, 16, (64, 64), 32), tmp_path / "p.pt")
     fallback = SimBackend(tmp_path / "absent.pt", training=same, progress_weights=partial)
