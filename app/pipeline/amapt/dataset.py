@@ -203,13 +203,19 @@ class DatasetFrame:
 
 
 class _SceneTools:
-    """The renderer, signed distance, labeller and pose weights of one scene."""
+    """The renderer, signed distance, labeller and pose weights of one scene.
 
-    def __init__(self, scene: LumenScene, cfg: DatasetConfig) -> None:
+    ``face_branch_ids`` the faces' airway ids when known (a reshaped scene keeps the plan's:
+    same faces, same airways); else each face gets its nearest centerline's."""
+
+    def __init__(self, scene: LumenScene, cfg: DatasetConfig,
+                 face_branch_ids: NDArray[np.int32] | None = None) -> None:
         v, f = np.asarray(scene.vertices_ct), np.asarray(scene.faces)
         self.scene = scene
+        self.face_branch_ids = (label_faces_by_branch(v, f, scene.tree)
+                                if face_branch_ids is None else face_branch_ids)
         self.renderer = EndoscopeRenderer(
-            v, f, camera=cfg.camera, face_branch_ids=label_faces_by_branch(v, f, scene.tree),
+            v, f, camera=cfg.camera, face_branch_ids=self.face_branch_ids,
             smooth=cfg.smooth_shading)
         self.base_shading = self.renderer.shading
         self.sdf = mesh_signed_distance(v, f)
@@ -249,7 +255,8 @@ class FrameGenerator:
             return self._plan_tools
         key = (int(seed), int(index) // shape.frames_per_shape)
         if key != self._shape_key:
-            self._shape_tools = _SceneTools(reshaped_scene(self.scene, shape, *key), self.config)
+            self._shape_tools = _SceneTools(reshaped_scene(self.scene, shape, *key), self.config,
+                                            self._plan_tools.face_branch_ids)
             self._shape_key = key
         return self._shape_tools
 
