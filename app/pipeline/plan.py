@@ -69,6 +69,7 @@ class PlanConfig:
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     centerline: CenterlineConfig = field(default_factory=CenterlineConfig)
     surface_smoothing_mm: float = 0.6
+    surface_taubin_iterations: int = 150
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,7 +131,8 @@ def make_plan(ct: CTVolume, *, config: PlanConfig | None = None,
     hook("surface", "start")
     t = clock()
     report(0.8, "surfaces: marching cubes")
-    lumen = mesh_from_mask(seg.mask, ct.ct_T_ijk, smoothing_mm=cfg.surface_smoothing_mm)
+    lumen = mesh_from_mask(seg.mask, ct.ct_T_ijk, smoothing_mm=cfg.surface_smoothing_mm,
+                           taubin_iterations=cfg.surface_taubin_iterations)
     lumen = decimate(lumen, RENDER_MAX_FACES)
     display = decimate(lumen, DISPLAY_MAX_FACES)
     timings["surface"] = clock() - t
@@ -138,6 +140,7 @@ def make_plan(ct: CTVolume, *, config: PlanConfig | None = None,
     report(1.0, f"plan ready: {len(named.tree)} branches")
     params = {"segmentation": asdict(cfg.segmentation), "centerline": asdict(cfg.centerline),
               "surface_smoothing_mm": cfg.surface_smoothing_mm,
+              "surface_taubin_iterations": cfg.surface_taubin_iterations,
               "seed_ct": None if seed_ct is None else [float(v) for v in seed_ct],
               "threshold_hu": threshold_hu,
               "chosen": {"seed_ct": [float(v) for v in seg.seed_ct],

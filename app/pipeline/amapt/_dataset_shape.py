@@ -12,6 +12,12 @@ wavelength and phase in two groups: long *bends* that curve and stretch whole ai
 bumps than the segmentation's). Tangents follow the map's Jacobian; radii the scale's geometric
 mean. The amplitudes shrink until the Jacobian's determinant is at least ``min_jacobian`` on
 the scene's points, so the map folds nothing there.
+
+The reshaped mesh is then smoothed by a random number of Taubin passes
+(:func:`app.pipeline.surface.smooth_surface`), from none (the segmentation's and the wall
+modes' bumps as they are) to a smooth wall: the patient's wall has its own relief, and a network
+that keys on the planned surface's voxel-scale relief (under the endoscope's light it shows as
+rings along the trachea) loses the airway where the real wall is smoother.
 """
 
 from __future__ import annotations
@@ -63,6 +69,8 @@ class ShapeConfig:
         surface lies within about 0.4 mm of the truth at 90 % of its vertices on the phantom).
     min_jacobian : float
         Smallest determinant of the map's Jacobian allowed on the scene's points.
+    smoothing_iterations : (int, int)
+        Range (inclusive, uniform) of Taubin passes applied to each reshaped mesh.
     """
 
     enabled: bool = True
@@ -71,6 +79,7 @@ class ShapeConfig:
     bends: ModeGroup = field(default_factory=lambda: ModeGroup(2.0, (30.0, 120.0), 6))
     wall: ModeGroup = field(default_factory=lambda: ModeGroup(0.4, (4.0, 12.0), 8))
     min_jacobian: float = 0.5
+    smoothing_iterations: tuple[int, int] = (0, 300)
 
     def __post_init__(self) -> None:
         if self.frames_per_shape < 1:
@@ -80,6 +89,10 @@ class ShapeConfig:
             raise ValueError(f"scale must be 0.5 <= low <= high <= 2, got {self.scale}")
         if not 0 < self.min_jacobian < s_lo ** 3:
             raise ValueError(f"min_jacobian must be in (0, scale low^3), got {self.min_jacobian}")
+        i_lo, i_hi = self.smoothing_iterations
+        if not 0 <= i_lo <= i_hi:
+            raise ValueError("smoothing_iterations must be 0 <= low <= high, got "
+                             f"{self.smoothing_iterations}")
 
 
 @dataclass(frozen=True, eq=False)

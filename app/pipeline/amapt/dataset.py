@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import trimesh
 from numpy.typing import NDArray
 
 from app import __version__
@@ -84,6 +85,7 @@ from app.pipeline.amapt._dataset_geometry import (
 from app.pipeline.amapt._dataset_shape import ShapeConfig, draw_reshape, reshape_tree
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 from app.pipeline.render import CameraModel, EndoscopeRenderer, label_faces_by_branch
+from app.pipeline.surface import smooth_surface
 
 __all__ = [
     "FORMAT",
@@ -225,15 +227,19 @@ class _SceneTools:
 
 def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
     """Reshaped copy ``key`` of ``scene`` for the dataset with ``seed`` (the plan's own scene
-    when reshaping is off): mesh vertices and tree through one smooth map."""
+    when reshaping is off): mesh vertices and tree through one smooth map, then the mesh
+    smoothed by a random number of Taubin passes (same faces)."""
     if not config.enabled:
         return scene
     rng = np.random.default_rng([int(seed), int(key), 0x5A7E])
     axis = np.concatenate([b.points for b in scene.tree.branches])
     f = draw_reshape(rng, config, axis.mean(axis=0),
                      points=np.concatenate([axis, np.asarray(scene.vertices_ct)]))
-    return LumenScene(reshape_tree(scene.tree, f), f(scene.vertices_ct),
-                      np.asarray(scene.faces), scene.source)
+    faces = np.asarray(scene.faces)
+    passes = int(rng.integers(config.smoothing_iterations[0], config.smoothing_iterations[1] + 1))
+    vertices = smooth_surface(trimesh.Trimesh(f(scene.vertices_ct), faces, process=False),
+                              passes).vertices
+    return LumenScene(reshape_tree(scene.tree, f), np.asarray(vertices), faces, scene.source)
 
 
 class FrameGenerator:

@@ -388,7 +388,7 @@ def test_reshaping_maps_mesh_and_tree_together(bifurcation):
     reshaped lumen as far from its wall as before (within the map's strain)."""
     scene, _ = bifurcation
     cfg = ShapeConfig(scale=(0.9, 1.1), bends=ModeGroup(2.0, (15.0, 40.0), 6),
-                      wall=ModeGroup(0.5, (3.0, 8.0), 8))
+                      wall=ModeGroup(0.5, (3.0, 8.0), 8), smoothing_iterations=(0, 0))
     moved = reshaped_scene(scene, cfg, seed=4, key=0)
     assert moved.faces is scene.faces or np.array_equal(moved.faces, scene.faces)
     d = np.linalg.norm(moved.vertices_ct - scene.vertices_ct, axis=1)
@@ -415,6 +415,29 @@ def test_reshaping_maps_mesh_and_tree_together(bifurcation):
     axis1 = np.concatenate([b.points for b in moved.tree.branches])
     assert sdf1(axis1).max() < 0
     np.testing.assert_allclose(sdf1(axis1), sdf0(axis0), atol=1.5)
+
+
+def test_reshaped_scenes_smooth_the_wall_by_a_drawn_number_of_passes(bifurcation):
+    """Each reshaped mesh is Taubin-smoothed by a drawn number of passes: smoothing takes the
+    short wall modes' bumps down again (here, with no bend or scale: their spread about the
+    original wall), keeps the faces and leaves the tree alone."""
+    scene, _ = bifurcation
+    bumps = ShapeConfig(scale=(1.0, 1.0), bends=ModeGroup(0.0, (30.0, 120.0), 0),
+                        wall=ModeGroup(0.3, (2.0, 4.0), 8))
+    rough = reshaped_scene(scene, replace(bumps, smoothing_iterations=(0, 0)), 4, 0)
+    smooth = reshaped_scene(scene, replace(bumps, smoothing_iterations=(300, 300)), 4, 0)
+    np.testing.assert_array_equal(rough.faces, smooth.faces)
+    for b0, b1 in zip(rough.tree.branches, smooth.tree.branches, strict=True):
+        np.testing.assert_array_equal(b0.points, b1.points)
+    wall = mesh_signed_distance(scene.vertices_ct, scene.faces)
+    z = scene.vertices_ct[:, 2]
+    tube = (z > 6.0) & (z < 22.0)  # the trachea's wall, away from its cap and the junction
+    off_rough = np.std(wall(rough.vertices_ct[tube]))  # the bumps' spread about the wall
+    off_smooth = np.std(wall(smooth.vertices_ct[tube]))
+    assert off_rough > 0.04  # mm: the bumps are there
+    assert off_smooth < 0.75 * off_rough
+    with pytest.raises(ValueError, match="smoothing_iterations"):
+        ShapeConfig(smoothing_iterations=(5, 2))
 
 
 def test_reshaped_frames_are_deterministic_and_change_every_shape_group(bifurcation):
