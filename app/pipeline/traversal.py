@@ -16,7 +16,11 @@ knows no device) and returns a command:
   the robot); slower when the reference point is far off the axis;
 - *switch* to the next airway on the route when the current airway's distal bifurcation is
   visible and nearer than ``switch_mm`` (the paper's d, 40 mm) and the next airway is visible;
-- *search*: when the current airway's reference point is lost, retract until it is seen again;
+- *search*: when the current airway's reference point is lost, retract until it is seen again.
+  Seen and lost have two thresholds (hysteresis): an airway comes into view at
+  ``visible_threshold`` and, while the scope advances in it, stays in view until its
+  probability falls below ``lost_threshold`` for ``lost_after_s``, so a probability that
+  wavers about one threshold does not make the scope retract and advance in turn;
 - *go back*: to reach the next landmark through a parent, retract (bending relaxed) until the
   insertion depth is ``backtrack_margin_mm`` shallower than where the scope entered the airway
   it is leaving (the robot's own insertion reading), and the next airway is in view;
@@ -133,6 +137,7 @@ class ControllerConfig:
     switch_mm: float = 40.0
     reach_mm: float = 14.0
     visible_threshold: float = 0.5
+    lost_threshold: float = 0.3
     lost_after_s: float = 0.3
     search_velocity_mm_s: float = 5.0
     backtrack_velocity_mm_s: float = 10.0
@@ -331,7 +336,9 @@ class TraversalController:
             s.mode = s.resume_mode if s.resume_mode != Mode.BACKOFF else Mode.ADVANCE
         cur = self.current_id
         nxt = self._next_id()
-        seen = pred.visible(cur, cfg.visible_threshold)
+        # hysteresis: advancing in an airway, it stays in view down to lost_threshold
+        seen = pred.visible(cur, cfg.visible_threshold if s.mode != Mode.ADVANCE
+                            else min(cfg.visible_threshold, cfg.lost_threshold))
         if seen:
             s.last_seen_s = pred.t_s
         # --- going back towards a parent ----------------------------------------------------

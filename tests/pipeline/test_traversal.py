@@ -4,6 +4,7 @@ hand-made predictions (the controller is pure: no clock, no device)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -127,6 +128,32 @@ def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search():
     c.step(prediction(1.0, {}), reading(1.0, 9.0))
     out = c.step(prediction(1.1, {}), reading(1.1, -12.0))  # 21 mm retracted, still lost
     assert out.mode == Mode.ABORTED and "lost" in out.events[-1][1]
+
+
+def test_seen_and_lost_have_two_thresholds():
+    """Advancing, the airway stays in view while its probability wavers above
+    lost_threshold; once lost, it must climb back to visible_threshold to count as found."""
+    tree = small_tree()
+    cfg = ControllerConfig(visible_threshold=0.5, lost_threshold=0.3, lost_after_s=0.3)
+    c = TraversalController(tree, plan_route(tree), cfg)
+
+    def wavering(t, p):
+        pred = prediction(t, {0: (0, 0, 40.0)})
+        pv = pred.p_visible.copy()
+        pv[0] = p
+        return replace(pred, p_visible=pv)
+
+    c.step(wavering(0.0, 0.9), reading(0.0, 10.0))
+    for k, p in enumerate((0.45, 0.35, 0.42, 0.33, 0.4, 0.36)):  # under 0.5 for 0.6 s
+        out = c.step(wavering(0.1 * (k + 1), p), reading(0.1 * (k + 1), 11.0 + k))
+        assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s > 0
+    c.step(wavering(0.8, 0.2), reading(0.8, 17.0))
+    out = c.step(wavering(1.2, 0.2), reading(1.2, 17.0))
+    assert out.mode == Mode.SEARCH and out.insertion_velocity_mm_s < 0
+    out = c.step(wavering(1.3, 0.45), reading(1.3, 16.5))  # above lost, not yet found
+    assert out.mode == Mode.SEARCH
+    out = c.step(wavering(1.4, 0.55), reading(1.4, 16.0))
+    assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s > 0
 
 
 def test_wall_contact_backs_off_then_resumes_and_grazing_only_slows():
