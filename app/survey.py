@@ -135,7 +135,7 @@ def make_perceiver(kind: str, plan: Plan, world: SimWorld | None = None, *,
             raise FileNotFoundError(
                 f"no AMAPT weights at {path}: train them (spreg dataset, spreg train) and pass "
                 "--model, or use --perceiver oracle in simulation")
-        return AmaptPredictor(path)
+        return AmaptPredictor(path, airways=len(plan.tree))
     raise ValueError(f"unknown perceiver {kind!r} (amapt or oracle)")
 
 

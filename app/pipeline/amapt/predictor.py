@@ -82,12 +82,18 @@ class AmaptPredictor:
     device : "cpu" (default) or a CUDA device.
     threshold : isVis / subVis probability counted as visible (:meth:`visible_ids`).
     num_threads : torch intra-op threads (default: all CPU cores); None leaves it alone on GPU.
+    airways : the plan's airway count (its ids are 0..airways-1): the network has outputs for
+        every id up to its ``max_airways``, but those the plan has not are never trained (their
+        labels do not exist) and say nothing, so they are reported invisible. None: all.
     """
 
     def __init__(self, model_path: str | os.PathLike, device: str | torch.device = "cpu",
-                 threshold: float = 0.5, num_threads: int | None = None) -> None:
+                 threshold: float = 0.5, num_threads: int | None = None,
+                 airways: int | None = None) -> None:
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+        if airways is not None and airways < 1:
+            raise ValueError(f"airways must be >= 1, got {airways}")
         self.device = torch.device(device)
         if self.device.type == "cpu":
             torch.set_num_threads(int(num_threads or os.cpu_count() or 1))
@@ -96,6 +102,7 @@ class AmaptPredictor:
         self.model = load_model(model_path, device=self.device)
         self.model_path = Path(model_path)
         self.threshold = float(threshold)
+        self.airways = None if airways is None else min(int(airways), self.model.max_airways)
         self.last_output: AmaptOutput | None = None
 
     @classmethod
@@ -132,10 +139,14 @@ class AmaptPredictor:
     def predict(self, image: NDArray[np.uint8], t_s: float, frame_index: int) -> AmaptPrediction:
         """The :class:`~app.pipeline.perception.Perceiver` call: one frame's prediction."""
         out = self.forward(image)
+        p_vis = out.is_vis_prob[0].double().cpu().numpy()
+        p_sub = out.sub_vis_prob[0].double().cpu().numpy()
+        if self.airways is not None:  # ids the plan has not: no label ever trained them
+            p_vis[self.airways:] = 0.0
+            p_sub[self.airways:] = 0.0
         return AmaptPrediction(
             t_s=float(t_s), frame_index=int(frame_index),
-            p_visible=out.is_vis_prob[0].double().cpu().numpy(),
-            p_sub_visible=out.sub_vis_prob[0].double().cpu().numpy(),
+            p_visible=p_vis, p_sub_visible=p_sub,
             reference_cam_mm=out.position_mm[0].double().cpu().numpy(),
             direction_cam=out.direction[0].double().cpu().numpy(),
             attention_hw=token_attention_map(out))

@@ -66,6 +66,20 @@ def test_the_same_frame_gives_the_same_prediction(predictor):
     assert not np.array_equal(a.reference_cam_mm, c.reference_cam_mm)
 
 
+def test_airways_the_plan_has_not_are_reported_invisible(model_file):
+    """Outputs for ids past the plan's tree were never trained: they read as not visible."""
+    full = AmaptPredictor(model_file, num_threads=1)
+    plan12 = AmaptPredictor(model_file, num_threads=1, airways=12)
+    a = full.predict(_frame(), 0.0, 0)
+    b = plan12.predict(_frame(), 0.0, 0)
+    np.testing.assert_array_equal(b.p_visible[:12], a.p_visible[:12])
+    assert np.all(a.p_visible[12:] > 0)
+    assert np.all(b.p_visible[12:] == 0) and np.all(b.p_sub_visible[12:] == 0)
+    assert all(i < 12 for i in b.visible_ids(0.01))
+    with pytest.raises(ValueError, match="airways"):
+        AmaptPredictor(model_file, airways=0)
+
+
 def test_pitch_yaw_toward_an_airway(predictor):
     pred = predictor.predict(_frame(), 0.0, 0)
     assert pitch_yaw_to(pred, 3) == steering_angles(pred.reference_cam_mm[3])
