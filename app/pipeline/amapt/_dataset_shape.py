@@ -71,6 +71,10 @@ class ShapeConfig:
         Smallest determinant of the map's Jacobian allowed on the scene's points.
     smoothing_iterations : (int, int)
         Range (inclusive, uniform) of Taubin passes applied to each reshaped mesh.
+    smoothing_max_edge_mm : float
+        The passes are for a segmentation's marching-cubes mesh (edges about a voxel long);
+        a mesh whose median edge is longer than this has no voxel relief to soften, and
+        hundreds of passes over its few long edges would shrink it, so it is left unsmoothed.
     """
 
     enabled: bool = True
@@ -80,6 +84,7 @@ class ShapeConfig:
     wall: ModeGroup = field(default_factory=lambda: ModeGroup(0.4, (4.0, 12.0), 8))
     min_jacobian: float = 0.5
     smoothing_iterations: tuple[int, int] = (0, 300)
+    smoothing_max_edge_mm: float = 2.0
 
     def __post_init__(self) -> None:
         if self.frames_per_shape < 1:
@@ -93,6 +98,9 @@ class ShapeConfig:
         if not 0 <= i_lo <= i_hi:
             raise ValueError("smoothing_iterations must be 0 <= low <= high, got "
                              f"{self.smoothing_iterations}")
+        if not self.smoothing_max_edge_mm > 0:
+            raise ValueError("smoothing_max_edge_mm must be > 0, got "
+                             f"{self.smoothing_max_edge_mm}")
 
 
 @dataclass(frozen=True, eq=False)

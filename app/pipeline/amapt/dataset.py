@@ -228,7 +228,8 @@ class _SceneTools:
 def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
     """Reshaped copy ``key`` of ``scene`` for the dataset with ``seed`` (the plan's own scene
     when reshaping is off): mesh vertices and tree through one smooth map, then the mesh
-    smoothed by a random number of Taubin passes (same faces)."""
+    smoothed by a random number of Taubin passes (same faces; none for a coarse mesh, see
+    :class:`ShapeConfig`)."""
     if not config.enabled:
         return scene
     rng = np.random.default_rng([int(seed), int(key), 0x5A7E])
@@ -237,9 +238,21 @@ def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) 
                      points=np.concatenate([axis, np.asarray(scene.vertices_ct)]))
     faces = np.asarray(scene.faces)
     passes = int(rng.integers(config.smoothing_iterations[0], config.smoothing_iterations[1] + 1))
+    if _median_edge_mm(scene.vertices_ct, faces) > config.smoothing_max_edge_mm:
+        passes = 0
     vertices = smooth_surface(trimesh.Trimesh(f(scene.vertices_ct), faces, process=False),
                               passes).vertices
     return LumenScene(reshape_tree(scene.tree, f), np.asarray(vertices), faces, scene.source)
+
+
+def _median_edge_mm(vertices: NDArray, faces: NDArray) -> float:
+    """Median length of the faces' edges (each edge counted once per face side)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if not len(f):
+        return 0.0
+    edges = v[np.roll(f, -1, axis=1)] - v[f]
+    return float(np.median(np.linalg.norm(edges, axis=-1)))
 
 
 class FrameGenerator:

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import trimesh
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
 from app.pipeline.amapt._dataset_shape import ModeGroup, draw_reshape
@@ -438,6 +439,25 @@ def test_reshaped_scenes_smooth_the_wall_by_a_drawn_number_of_passes(bifurcation
     assert off_smooth < 0.75 * off_rough
     with pytest.raises(ValueError, match="smoothing_iterations"):
         ShapeConfig(smoothing_iterations=(5, 2))
+
+
+def test_a_coarse_mesh_is_not_smoothed_into_a_thinner_tube():
+    """The passes are for a voxel-fine mesh: a cylinder of 60 mm faces (no voxel relief)
+    would shrink to a thread under them, so it keeps its shape, and the tree stays inside."""
+    mesh = trimesh.creation.cylinder(radius=5.0, height=60.0, sections=64)
+    mesh.apply_translation([0.0, 0.0, 30.0])
+    pts = np.linspace([0.0, 0.0, 2.0], [0.0, 0.0, 58.0], 57)
+    tree = AirwayTree((Branch(0, None, (), 0, None, pts, polyline_tangents(pts),
+                              np.full(len(pts), 5.0)),))
+    scene = LumenScene(tree, np.asarray(mesh.vertices), np.asarray(mesh.faces), "tube")
+    still = ShapeConfig(scale=(1.0, 1.0), bends=ModeGroup(0.0, (30.0, 120.0), 0),
+                        wall=ModeGroup(0.0, (2.0, 4.0), 0), smoothing_iterations=(300, 300))
+    kept = reshaped_scene(scene, still, 1, 0)
+    np.testing.assert_allclose(kept.vertices_ct, scene.vertices_ct, atol=1e-9)
+    shrunk = reshaped_scene(scene, replace(still, smoothing_max_edge_mm=100.0), 1, 0)
+    assert np.linalg.norm(shrunk.vertices_ct[:, :2], axis=1).max() < 4.0  # what it guards
+    with pytest.raises(ValueError, match="smoothing_max_edge_mm"):
+        ShapeConfig(smoothing_max_edge_mm=0.0)
 
 
 def test_reshaped_frames_are_deterministic_and_change_every_shape_group(bifurcation):
