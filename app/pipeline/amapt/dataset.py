@@ -238,21 +238,13 @@ def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) 
                      points=np.concatenate([axis, np.asarray(scene.vertices_ct)]))
     faces = np.asarray(scene.faces)
     passes = int(rng.integers(config.smoothing_iterations[0], config.smoothing_iterations[1] + 1))
-    if _median_edge_mm(scene.vertices_ct, faces) > config.smoothing_max_edge_mm:
+    mesh = trimesh.Trimesh(f(scene.vertices_ct), faces, process=False)
+    ends = mesh.vertices[mesh.edges]  # every face's three edges, (3F, 2, 3)
+    if len(ends) and np.median(np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)) \
+            > config.smoothing_max_edge_mm:
         passes = 0
-    vertices = smooth_surface(trimesh.Trimesh(f(scene.vertices_ct), faces, process=False),
-                              passes).vertices
+    vertices = smooth_surface(mesh, passes).vertices
     return LumenScene(reshape_tree(scene.tree, f), np.asarray(vertices), faces, scene.source)
-
-
-def _median_edge_mm(vertices: NDArray, faces: NDArray) -> float:
-    """Median length of the faces' edges (each edge counted once per face side)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if not len(f):
-        return 0.0
-    edges = v[np.roll(f, -1, axis=1)] - v[f]
-    return float(np.median(np.linalg.norm(edges, axis=-1)))
 
 
 class FrameGenerator:
