@@ -266,7 +266,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         shape=ShapeConfig(enabled=not args.no_reshape),
         camera=CameraModel(args.size, args.size, math.radians(args.fov)),
         frames_per_shard=args.shard_size,
-        poses=dataclasses.replace(PoseConfig(), retrograde_fraction=args.retrograde),
+        poses=dataclasses.replace(
+            PoseConfig(), retrograde_fraction=args.retrograde,
+            **({} if args.deeper_weight is None else {"deeper_weight": args.deeper_weight})),
         appearance=AppearanceConfig(enabled=not args.no_augment))
     scene = LumenScene.from_plan(args.plan_dir)
     start = len(open_dataset(args.out)) if args.resume and (args.out / "manifest.json").exists() \
@@ -602,6 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "same for any N)")
     p.add_argument("--retrograde", type=float, default=0.0, metavar="FRACTION",
                    help="fraction of views looking proximally (default 0)")
+    p.add_argument("--deeper-weight", type=float, metavar="W",
+                   help="pose weight of a branch beyond generation 3 relative to a main one "
+                        "(default 0.1, PoseConfig's; 0 keeps every pose in generations 0-3)")
     p.add_argument("--no-augment", action="store_true",
                    help="plain renderer appearance (no domain randomisation, no lens distortion)")
     p.add_argument("--no-reshape", action="store_true",

@@ -269,7 +269,7 @@ def _tube_plan(path):
 
 
 def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
-    from app.pipeline.amapt.dataset import open_dataset
+    from app.pipeline.amapt.dataset import PoseConfig, open_dataset
 
     plan = _tube_plan(tmp_path / "plan")
     out = tmp_path / "ds"
@@ -284,6 +284,11 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert len(ds) == 6 and ds.frame(5)["images"].shape == (32, 32, 3)
     assert [s["n_frames"] for s in ds.shards] == [2, 1, 2, 1]
     assert ds.manifest["plan"]["path"] == str(plan)
+    assert ds.manifest["generator"]["poses"]["deeper_weight"] == PoseConfig().deeper_weight
+    only_main = tmp_path / "ds_main"
+    assert main([*common[:3], str(only_main), *common[4:], "--n", "2",
+                 "--deeper-weight", "0"]) == 0
+    assert open_dataset(only_main).manifest["generator"]["poses"]["deeper_weight"] == 0.0
     with pytest.raises(SystemExit):
         main(["dataset", "--help"])
     assert "usage: spreg dataset" in capsys.readouterr().out

@@ -49,6 +49,13 @@ class PoseConfig:
         Relative weight of branches of generation 0, 1, 2, ... (the traversal's main airways);
         generations beyond the tuple get ``deeper_weight``. A branch's chance is its weight
         times ``sqrt(length)`` (so the long trachea does not crowd out short lobar bronchi).
+        The trachea weighs 2: it is one long branch, so at the square root its poses lay less
+        than half as densely per mm as the main bronchi's, yet every survey drives its whole
+        length and then the approach to the main carina. ``deeper_weight`` is 0.1: a tree has
+        many more deep branches than main ones, so at 0.3 over half the poses lay beyond the
+        lobar bronchi the survey drives (on the default phantom's plan 47 % in generations
+        0-3; at 0.1, 72 %). Deep airways are still labelled in every frame and still seen
+        from poses of their own.
     min_radius_mm : float
         Branches whose median radius is below this are too narrow for a scope: never a pose
         (they are still labelled).
@@ -68,8 +75,8 @@ class PoseConfig:
         in the traversal (the labels would be valid for one).
     """
 
-    generation_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
-    deeper_weight: float = 0.3
+    generation_weights: tuple[float, ...] = (2.0, 1.0, 1.0, 1.0)
+    deeper_weight: float = 0.1
     min_radius_mm: float = 1.0
     max_offset_fraction: float = 0.7
     wall_clearance_mm: float = 1.0

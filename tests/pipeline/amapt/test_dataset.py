@@ -23,6 +23,7 @@ from app.pipeline.amapt.dataset import (
     LumenScene,
     PoseConfig,
     ShapeConfig,
+    branch_weights,
     camera_pose,
     generate_dataset,
     mesh_signed_distance,
@@ -224,6 +225,20 @@ def test_poses_stay_inside_the_lumen(bifurcation):
         retro.point_index] < 0
     only_trachea = PoseConfig(generation_weights=(1.0,), deeper_weight=0.0)
     assert {sample_pose(scene.tree, rng, only_trachea).branch_id for _ in range(20)} == {0}
+
+
+def test_branch_weights_follow_generation_and_square_root_of_length(bifurcation):
+    scene, _ = bifurcation
+    tree = scene.tree
+    root_len = math.sqrt(tree[0].length_mm)
+    child_len = np.array([math.sqrt(tree[k].length_mm) for k in (1, 2)])
+    w = branch_weights(tree, PoseConfig())  # the trachea weighs twice a main bronchus
+    np.testing.assert_allclose(w, np.r_[2 * root_len, child_len] / (2 * root_len
+                                                                     + child_len.sum()))
+    deep = branch_weights(tree, PoseConfig(generation_weights=(1.0,), deeper_weight=0.25))
+    np.testing.assert_allclose(deep[1:] / deep[0], 0.25 * child_len / root_len)
+    with pytest.raises(DatasetError, match="no branch is wide enough"):
+        branch_weights(tree, PoseConfig(min_radius_mm=100.0))
 
 
 def test_a_centerline_outside_the_mesh_is_refused(bifurcation):
