@@ -53,9 +53,9 @@ class PoseConfig:
         than half as densely per mm as the main bronchi's, yet every survey drives its whole
         length and then the approach to the main carina. ``deeper_weight`` is 0.1: a tree has
         many more deep branches than main ones, so at 0.3 over half the poses lay beyond the
-        lobar bronchi the survey drives (on the default phantom's plan 47 % in generations
-        0-3; at 0.1, 72 %). Deep airways are still labelled in every frame and still seen
-        from poses of their own.
+        lobar bronchi the survey drives. On the default phantom's plan the old weights put 47 %
+        of the poses in generations 0-3 and 8 % in the trachea, these 75 % and 21 %. Deep
+        airways are still labelled in every frame and still seen from poses of their own.
     min_radius_mm : float
         Branches whose median radius is below this are too narrow for a scope: never a pose
         (they are still labelled).
