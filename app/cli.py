@@ -257,13 +257,15 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         LumenScene,
         PoseConfig,
         ShapeConfig,
+        TubeConfig,
         generate_dataset,
         open_dataset,
     )
     from app.pipeline.render import CameraModel
 
+    tubes = TubeConfig() if args.tube_fraction is None else TubeConfig(fraction=args.tube_fraction)
     config = DatasetConfig(
-        shape=ShapeConfig(enabled=not args.no_reshape),
+        shape=ShapeConfig(enabled=not args.no_reshape, tubes=tubes),
         camera=CameraModel(args.size, args.size, math.radians(args.fov)),
         frames_per_shard=args.shard_size,
         poses=dataclasses.replace(
@@ -612,6 +614,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-reshape", action="store_true",
                    help="every frame from the plan's own mesh (by default each 128 frames come "
                         "from a smoothly reshaped copy of mesh and tree)")
+    p.add_argument("--tube-fraction", type=float, metavar="F",
+                   help="share of the reshaped copies built on a tube model of the plan's tree "
+                        "instead of its mesh (default 0.5, TubeConfig's; 0: the mesh only)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted dataset in OUT (same plan, seed and options)")
     p.add_argument("--overwrite", action="store_true",

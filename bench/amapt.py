@@ -19,10 +19,12 @@ the ablation for as many optimizer steps as that one made.
 Acceptance (issue 6): isVis F1 >= 0.90, subVis F1 >= 0.85, position median <= 3 mm,
 orientation median <= 10 deg, >= 15 frames/s on the 2-core CPU.
 
-``--gap PLAN_DIR`` also scores the first model on the same poses shown three more ways: by the
+``--gap PLAN_DIR`` also scores the first model on the same poses shown four more ways: by the
 training renderer on the plan's mesh (its own look), by the camera on the plan's mesh without
-its mottling, and by the camera on the plan's mesh. From one to the next, one difference to
-the benchmark's frames is added: the camera's look, its texture, the true anatomy.
+its mottling, by the camera on the plan's mesh, and by the camera on a tube model of the plan's
+tree (the same airways on a surface that is not the plan's). From one to the next, one
+difference to the benchmark's frames is added: the camera's look, its texture, the true
+anatomy; the tube model tells a surface the network learned from airways it learned.
 
 Labels use the pinhole field of view; the simulated camera's barrel distortion shows a little
 more near the corners, so an airway seen only there counts as not visible.
@@ -52,10 +54,11 @@ from app.pipeline.amapt.dataset import (
     mesh_signed_distance,
     open_dataset,
     sample_pose,
+    tree_cones,
 )
 from app.pipeline.amapt.predictor import AmaptPredictor, default_model_path
 from app.pipeline.amapt.train import TrainConfig, eval_airway_mask, perception_metrics, train
-from app.pipeline.phantom import PhantomConfig, build_phantom, cache_root
+from app.pipeline.phantom import PhantomConfig, build_phantom, cache_root, cones_mesh
 from app.pipeline.render import CameraModel, EndoscopeRenderer
 
 OUT = Path(__file__).resolve().parent / "out"
@@ -128,6 +131,14 @@ def _with_eval_airways(arrays: dict, tree, max_airways: int) -> dict:
     return arrays
 
 
+def _tube_model(tree) -> tuple[np.ndarray, np.ndarray]:
+    """The tree's tubes with the middle of the training draws' parameters (1.5 mm cones, radii
+    smoothed over 4 mm, factor 1, a 0.6 mm grid): a surface of the plan's airways that is not
+    its mesh."""
+    mesh = cones_mesh(tree_cones(tree, spacing_mm=1.5, smoothing_mm=4.0), 0.6)
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
 def domain_gap(model: Path, n: int, seed: int, plan_dir: Path) -> list[dict]:
     """One model on the same held-out poses shown four ways, from the training renderer to
     the benchmark's camera: where between them the scores are lost."""
@@ -138,6 +149,8 @@ def domain_gap(model: Path, n: int, seed: int, plan_dir: Path) -> list[dict]:
         "camera without mottling, planned mesh": lambda: held_out_frames(
             n, seed, tree, mesh=planned, appearance=CameraAppearance(texture_contrast=0.0)),
         "camera, planned mesh": lambda: held_out_frames(n, seed, tree, mesh=planned),
+        "camera, tube model of the planned tree": lambda: held_out_frames(
+            n, seed, tree, mesh=_tube_model(tree)),
         "camera, true anatomy (the benchmark)": lambda: held_out_frames(n, seed, tree),
     }
     return [{"variant": name, **evaluate(model, make())} for name, make in ways.items()]

@@ -269,7 +269,7 @@ def _tube_plan(path):
 
 
 def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
-    from app.pipeline.amapt.dataset import PoseConfig, open_dataset
+    from app.pipeline.amapt.dataset import PoseConfig, TubeConfig, open_dataset
 
     plan = _tube_plan(tmp_path / "plan")
     out = tmp_path / "ds"
@@ -287,8 +287,11 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert ds.manifest["generator"]["poses"]["deeper_weight"] == PoseConfig().deeper_weight
     only_main = tmp_path / "ds_main"
     assert main([*common[:3], str(only_main), *common[4:], "--n", "2",
-                 "--deeper-weight", "0"]) == 0
-    assert open_dataset(only_main).manifest["generator"]["poses"]["deeper_weight"] == 0.0
+                 "--deeper-weight", "0", "--tube-fraction", "0.25"]) == 0
+    generator = open_dataset(only_main).manifest["generator"]
+    assert generator["poses"]["deeper_weight"] == 0.0
+    assert generator["shape"]["tubes"]["fraction"] == 0.25
+    assert ds.manifest["generator"]["shape"]["tubes"]["fraction"] == TubeConfig().fraction
     with pytest.raises(SystemExit):
         main(["dataset", "--help"])
     assert "usage: spreg dataset" in capsys.readouterr().out

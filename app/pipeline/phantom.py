@@ -50,6 +50,7 @@ __all__ = [
     "PhantomTruth",
     "build_phantom",
     "cached_phantom",
+    "cones_mesh",
     "load_phantom_truth",
     "write_phantom",
 ]
@@ -142,19 +143,32 @@ class PhantomTruth:
         return mask[::-1, :, ::-1] if flip else mask
 
     def lumen_mesh(self, step_mm: float = 1.0, max_faces: int | None = None) -> trimesh.Trimesh:
-        """The lumen surface by marching cubes of the exact distance on a ``step_mm`` grid.
+        """The lumen surface (:func:`cones_mesh` of the exact lumen on a ``step_mm`` grid).
 
         With ``max_faces`` the mesh is decimated (e.g. 50 000 for the browser).
         """
-        lo = np.min([c.bounds(2 * step_mm)[0] for c in self.lumen], axis=0)
-        hi = np.max([c.bounds(2 * step_mm)[1] for c in self.lumen], axis=0)
-        spacing = np.full(3, float(step_mm))
-        shape = tuple(int(n) for n in np.ceil((hi - lo) / spacing).astype(int) + 1)
-        grid = VoxelGrid(lo, spacing, shape)  # type: ignore[arg-type]
-        sdf = np.full(shape, np.float32(4 * step_mm), dtype=np.float32)
-        paint_cones(sdf, grid, self.lumen, margin_mm=2 * step_mm)
-        mesh = mesh_from_levelset(sdf, grid.ct_T_ijk, 0.0)
-        return decimate(mesh, max_faces) if max_faces else mesh
+        return cones_mesh(self.lumen, step_mm, max_faces)
+
+
+def cones_mesh(cones: tuple[RoundCone, ...], step_mm: float = 1.0,
+               max_faces: int | None = None) -> trimesh.Trimesh:
+    """The surface of a union of round cones: marching cubes of its exact distance, sampled on
+    an axis-aligned ``step_mm`` grid around them (decimated to ``max_faces`` when given)."""
+    if not cones:
+        raise ValueError("no cones to mesh")
+    lo = np.min([c.bounds(2 * step_mm)[0] for c in cones], axis=0)
+    hi = np.max([c.bounds(2 * step_mm)[1] for c in cones], axis=0)
+    spacing = np.full(3, float(step_mm))
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / spacing).astype(int) + 1)
+    grid = VoxelGrid(lo, spacing, shape)  # type: ignore[arg-type]
+    sdf = np.full(shape, np.float32(4 * step_mm), dtype=np.float32)
+    paint_cones(sdf, grid, cones, margin_mm=2 * step_mm)
+    # a sample on (or a hair from) the level puts several of marching cubes' vertices on one
+    # grid point, and the merged mesh has degenerate, non-manifold faces there (a radius a
+    # whole number of steps from a grid-aligned axis does it): move such samples a micrometre out
+    sdf[np.abs(sdf) < 1e-3] = np.float32(1e-3)
+    mesh = mesh_from_levelset(sdf, grid.ct_T_ijk, 0.0)
+    return decimate(mesh, max_faces) if max_faces else mesh
 
 
 @dataclass(frozen=True, eq=False)

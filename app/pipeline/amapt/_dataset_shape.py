@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.pipeline.airway_tree import AirwayTree
+from app.pipeline.amapt._dataset_tubes import TubeConfig
 
 __all__ = ["ModeGroup", "ShapeConfig", "SmoothReshape", "draw_reshape", "reshape_tree"]
 
@@ -75,6 +76,9 @@ class ShapeConfig:
         The passes are for a segmentation's marching-cubes mesh (edges about a voxel long);
         a mesh whose median edge is longer than this has no voxel relief to soften, and
         hundreds of passes over its few long edges would shrink it, so it is left unsmoothed.
+    tubes : TubeConfig
+        The share of the copies that start from a tube model of the plan's tree instead of its
+        mesh, and how those are drawn (:mod:`._dataset_tubes`).
     """
 
     enabled: bool = True
@@ -85,6 +89,7 @@ class ShapeConfig:
     min_jacobian: float = 0.5
     smoothing_iterations: tuple[int, int] = (0, 300)
     smoothing_max_edge_mm: float = 2.0
+    tubes: TubeConfig = field(default_factory=TubeConfig)
 
     def __post_init__(self) -> None:
         if self.frames_per_shape < 1:

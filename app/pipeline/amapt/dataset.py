@@ -83,6 +83,7 @@ from app.pipeline.amapt._dataset_geometry import (
     sample_pose,
 )
 from app.pipeline.amapt._dataset_shape import ShapeConfig, draw_reshape, reshape_tree
+from app.pipeline.amapt._dataset_tubes import TubeConfig, draw_tube_mesh, tree_cones
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 from app.pipeline.render import CameraModel, EndoscopeRenderer, label_faces_by_branch
 from app.pipeline.surface import smooth_surface
@@ -105,12 +106,15 @@ __all__ = [
     "PoseConfig",
     "SampledPose",
     "ShapeConfig",
+    "TubeConfig",
     "camera_pose",
     "generate_dataset",
     "mesh_signed_distance",
     "open_dataset",
     "reshaped_scene",
     "sample_pose",
+    "scene_base",
+    "tree_cones",
     "tree_sha256",
 ]
 
@@ -135,8 +139,9 @@ class DatasetConfig:
     #: Phong shading (interpolated vertex normals): a network then does not learn the facets of
     #: the planned mesh, which the camera's view of the real (or simulated) airway does not have
     smooth_shading: bool = True
-    #: frames are drawn from smoothly reshaped copies of the plan (mesh and tree together), so a
-    #: network learns the airways' layout rather than one segmentation's exact shape
+    #: frames are drawn from smoothly reshaped copies of the plan (mesh and tree together; a
+    #: share of them start from a tube model of the tree instead of the mesh), so a network
+    #: learns the airways' layout rather than one segmentation's exact shape and surface
     shape: ShapeConfig = field(default_factory=ShapeConfig)
 
     def __post_init__(self) -> None:
@@ -225,6 +230,18 @@ class _SceneTools:
         self.weights = branch_weights(scene.tree, cfg.poses, cfg.max_airways)
 
 
+def scene_base(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
+    """What reshaped copy ``key`` of the dataset with ``seed`` starts from: ``scene`` itself, or
+    (a share ``config.tubes.fraction`` of the copies) a tube model of its tree with the same
+    tree (see :mod:`._dataset_tubes`)."""
+    rng = np.random.default_rng([int(seed), int(key), 0x70BE])
+    if not config.enabled or rng.random() >= config.tubes.fraction:
+        return scene
+    mesh = draw_tube_mesh(rng, scene.tree, config.tubes)
+    return LumenScene(scene.tree, np.asarray(mesh.vertices), np.asarray(mesh.faces),
+                      scene.source)
+
+
 def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
     """Reshaped copy ``key`` of ``scene`` for the dataset with ``seed`` (the plan's own scene
     when reshaping is off): mesh vertices and tree through one smooth map, then the mesh
@@ -266,8 +283,10 @@ class FrameGenerator:
             return self._plan_tools
         key = (int(seed), int(index) // shape.frames_per_shape)
         if key != self._shape_key:
-            self._shape_tools = _SceneTools(reshaped_scene(self.scene, shape, *key), self.config,
-                                            self._plan_tools.face_branch_ids)
+            base = scene_base(self.scene, shape, *key)
+            face_ids = self._plan_tools.face_branch_ids if base is self.scene else None
+            self._shape_tools = _SceneTools(reshaped_scene(base, shape, *key), self.config,
+                                            face_ids)
             self._shape_key = key
         return self._shape_tools
 

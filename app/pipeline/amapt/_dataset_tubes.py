@@ -1,0 +1,120 @@
+"""Tube models of a planned airway tree (private to :mod:`.dataset`).
+
+A network trained on frames of one lumen mesh learns that mesh's own surface, down to the
+fraction-of-a-millimetre relief the segmentation and marching cubes left on it, and uses it to
+tell airways apart. Smooth reshaping (:mod:`._dataset_shape`) moves the relief but keeps the
+mesh's vertices and faces, and the network still found it: shown another surface of the same
+airways (within 0.2 mm of the plan's almost everywhere), its scores fell from those on the
+plan's own mesh to those of a new patient.
+
+Some training scenes are therefore rebuilt from the plan's centerline tree alone, a surface the
+plan's mesh has never been: every branch a chain of round cones through its centerline points
+(the tree's radii, median-filtered and smoothed along the branch, times a random factor
+per branch), the lumen their union,
+meshed by marching cubes of its exact distance on a grid of random step. Each copy has its own
+cone spacing, radii and triangulation, so no two share a relief. Where two daughters leave their
+parent their cones cross in a crease, a sharper carina than a segmentation gives, as real
+airways have. The tree is the plan's own, so every label holds unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.ndimage import gaussian_filter1d, median_filter
+
+from app.pipeline.airway_tree import AirwayTree
+from app.pipeline.phantom import cones_mesh
+from app.pipeline.sdf import RoundCone
+
+__all__ = ["TubeConfig", "draw_tube_mesh", "tree_cones"]
+
+#: radii below this (mm) are raised to it: a tube thinner than the grid would break apart
+MIN_RADIUS_MM = 0.5
+
+
+@dataclass(frozen=True)
+class TubeConfig:
+    """How often and how tube-model scenes are drawn (ranges are uniform, inclusive; mm).
+
+    Attributes
+    ----------
+    fraction : float
+        Share of the reshaped scenes built on a tube model instead of the plan's mesh.
+    spacing_mm : (float, float)
+        Distance between the centerline points that bound one cone.
+    radius_smoothing_mm : (float, float)
+        Gaussian width (along the branch) that smooths each branch's radii after a 5-point
+        median: a distance-transform radius jumps by a voxel from one point to the next, and a
+        chain of cones would show every jump as a ring.
+    radius_factor : (float, float)
+        Factor on each branch's radii (one draw per branch). A distance-transform radius, the
+        largest sphere inside the segmented voxels, falls short of the wall by up to half a
+        voxel, so the range reaches above 1 more than below.
+    step_mm : (float, float)
+        The marching-cubes grid step.
+    """
+
+    fraction: float = 0.5
+    spacing_mm: tuple[float, float] = (0.75, 2.5)
+    radius_smoothing_mm: tuple[float, float] = (2.0, 8.0)
+    radius_factor: tuple[float, float] = (0.95, 1.15)
+    step_mm: tuple[float, float] = (0.5, 0.8)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.fraction <= 1.0:
+            raise ValueError(f"fraction must be in [0, 1], got {self.fraction}")
+        for name in ("spacing_mm", "radius_smoothing_mm", "radius_factor", "step_mm"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name} must be 0 < low <= high, got {(lo, hi)}")
+
+
+def tree_cones(tree: AirwayTree, *, spacing_mm: float = 1.0, smoothing_mm: float = 0.0,
+               radius_factors: np.ndarray | None = None) -> tuple[RoundCone, ...]:
+    """Round cones along every branch of ``tree``, between centerline points about
+    ``spacing_mm`` apart (each branch's first and last point kept, so a child starts where its
+    parent ends). The radii are median-filtered over 5 points, smoothed by a Gaussian of
+    ``smoothing_mm`` along the branch (0: not) and multiplied by ``radius_factors[branch
+    index]`` (default 1)."""
+    if spacing_mm <= 0:
+        raise ValueError(f"spacing_mm must be > 0, got {spacing_mm}")
+    cones: list[RoundCone] = []
+    for k, b in enumerate(tree.branches):
+        pts = np.asarray(b.points, dtype=np.float64)
+        if len(pts) == 0:
+            continue
+        radii = np.asarray(b.radii, dtype=np.float64)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        if len(radii) >= 5:
+            radii = median_filter(radii, size=5, mode="nearest")
+        if smoothing_mm > 0 and len(radii) > 1 and arc[-1] > 0:
+            sigma_points = smoothing_mm / (arc[-1] / (len(radii) - 1))
+            radii = gaussian_filter1d(radii, sigma_points, mode="nearest")
+        factor = 1.0 if radius_factors is None else float(radius_factors[k])
+        radii = np.maximum(radii * factor, MIN_RADIUS_MM)
+        n = max(int(round(arc[-1] / spacing_mm)), 1)
+        keep = np.searchsorted(arc, np.linspace(0.0, arc[-1], n + 1)).clip(0, len(pts) - 1)
+        keep = np.unique(np.concatenate([[0], keep, [len(pts) - 1]]))
+        if len(keep) == 1:  # a one-point branch: a sphere
+            keep = np.array([0, 0])
+        for i, j in zip(keep[:-1], keep[1:], strict=True):
+            cones.append(RoundCone(tuple(pts[i]), tuple(pts[j]),  # type: ignore[arg-type]
+                                   float(radii[i]), float(radii[j])))
+    if not cones:
+        raise ValueError("the tree has no centerline points to build tubes on")
+    return tuple(cones)
+
+
+def draw_tube_mesh(rng: np.random.Generator, tree: AirwayTree, config: TubeConfig
+                   ) -> trimesh.Trimesh:
+    """A tube-model lumen of ``tree`` with its parameters drawn from ``config``."""
+    spacing = float(rng.uniform(*config.spacing_mm))
+    smoothing = float(rng.uniform(*config.radius_smoothing_mm))
+    factors = rng.uniform(*config.radius_factor, size=len(tree.branches))
+    step = float(rng.uniform(*config.step_mm))
+    cones = tree_cones(tree, spacing_mm=spacing, smoothing_mm=smoothing,
+                       radius_factors=factors)
+    return cones_mesh(cones, step)
