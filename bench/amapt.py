@@ -140,7 +140,7 @@ def _tube_model(tree) -> tuple[np.ndarray, np.ndarray]:
 
 
 def domain_gap(model: Path, n: int, seed: int, plan_dir: Path) -> list[dict]:
-    """One model on the same held-out poses shown four ways, from the training renderer to
+    """One model on the same held-out poses shown five ways, from the training renderer to
     the benchmark's camera: where between them the scores are lost."""
     scene = LumenScene.from_plan(plan_dir)
     tree, planned = scene.tree, (scene.vertices_ct, scene.faces)

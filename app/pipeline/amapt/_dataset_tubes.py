@@ -4,17 +4,16 @@ A network trained on frames of one lumen mesh learns that mesh's own surface, do
 fraction-of-a-millimetre relief the segmentation and marching cubes left on it, and uses it to
 tell airways apart. Smooth reshaping (:mod:`._dataset_shape`) moves the relief but keeps the
 mesh's vertices and faces, and the network still found it: shown another surface of the same
-airways (within 0.2 mm of the plan's almost everywhere), its scores fell from those on the
-plan's own mesh to those of a new patient.
+airways (on the default phantom the true one, within 0.4 mm of the plan's at 90 % of its
+vertices), its scores fell from those on the plan's own mesh to those of a new patient.
 
 Some training scenes are therefore rebuilt from the plan's centerline tree alone, a surface the
 plan's mesh has never been: every branch a chain of round cones through its centerline points
-(the tree's radii, median-filtered and smoothed along the branch, times a random factor
-per branch), the lumen their union,
-meshed by marching cubes of its exact distance on a grid of random step. Each copy has its own
-cone spacing, radii and triangulation, so no two share a relief. Where two daughters leave their
-parent their cones cross in a crease, a sharper carina than a segmentation gives, as real
-airways have. The tree is the plan's own, so every label holds unchanged.
+(the tree's radii, median-filtered and smoothed along the branch, times a random factor per
+branch), the lumen their union, meshed by marching cubes of its exact distance on a grid of
+random step. Each copy has its own cone spacing, radii and triangulation, so no two share a
+relief; where two daughters leave their parent their cones cross in a crease. The tree is the
+plan's own, so every label holds unchanged.
 """
 
 from __future__ import annotations

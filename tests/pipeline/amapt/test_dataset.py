@@ -31,9 +31,9 @@ from app.pipeline.amapt.dataset import (
     reshaped_scene,
     sample_pose,
 )
+from app.pipeline.phantom import cones_mesh
 from app.pipeline.render import CameraModel, EndoscopeRenderer
 from app.pipeline.sdf import RoundCone, union_sdf
-from app.pipeline.surface import mesh_from_levelset
 
 CAM = CameraModel(64, 64, math.radians(60))
 STEP_MM = 0.5
@@ -52,21 +52,9 @@ def _tree(segments, parents, radii):
     return AirwayTree(tuple(out))
 
 
-def _mesh(cones):
-    """Closed surface of the union of round cones (marching cubes on the exact distance)."""
-    lo = np.min([c.bounds(2.0)[0] for c in cones], axis=0)
-    hi = np.max([c.bounds(2.0)[1] for c in cones], axis=0)
-    shape = tuple(int(n) for n in np.ceil((hi - lo) / STEP_MM) + 1)
-    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
-    sdf = union_sdf(lo + idx * STEP_MM, list(cones)).reshape(shape)
-    ct_T_ijk = np.diag([STEP_MM, STEP_MM, STEP_MM, 1.0])
-    ct_T_ijk[:3, 3] = lo
-    return mesh_from_levelset(sdf, ct_T_ijk, 0.0)
-
-
 def _scene(segments, parents, radii):
     cones = [RoundCone(tuple(a), tuple(b), r, r) for (a, b), r in zip(segments, radii, strict=True)]
-    mesh = _mesh(cones)
+    mesh = cones_mesh(tuple(cones), STEP_MM)
     tree = _tree(segments, parents, radii)
     return LumenScene(tree, mesh.vertices, mesh.faces, "synthetic"), cones
 

@@ -90,7 +90,7 @@ def test_drawn_tube_models_differ_from_copy_to_copy_and_hold_the_tree():
     b = draw_tube_mesh(np.random.default_rng(2), tree, cfg)
     again = draw_tube_mesh(np.random.default_rng(1), tree, cfg)
     np.testing.assert_array_equal(a.vertices, again.vertices)
-    assert len(a.faces) != len(b.faces) or not np.allclose(a.vertices, b.vertices)
+    assert a.vertices.shape != b.vertices.shape or not np.allclose(a.vertices, b.vertices)
     for m in (a, b):
         assert m.is_watertight
         axis = np.concatenate([br.points[4:-4] for br in tree.branches])
