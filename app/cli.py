@@ -270,7 +270,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         frames_per_shard=args.shard_size,
         poses=dataclasses.replace(
             PoseConfig(), retrograde_fraction=args.retrograde,
-            **({} if args.deeper_weight is None else {"deeper_weight": args.deeper_weight})),
+            **({} if args.deeper_weight is None else {"deeper_weight": args.deeper_weight}),
+            **({} if args.turn_fraction is None else {"turn_fraction": args.turn_fraction})),
         appearance=AppearanceConfig(enabled=not args.no_augment))
     scene = LumenScene.from_plan(args.plan_dir)
     start = len(open_dataset(args.out)) if args.resume and (args.out / "manifest.json").exists() \
@@ -609,6 +610,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deeper-weight", type=float, metavar="W",
                    help="pose weight of a branch beyond generation 3 relative to a main one "
                         "(default 0.1, PoseConfig's; 0 keeps every pose in generations 0-3)")
+    p.add_argument("--turn-fraction", type=float, metavar="F",
+                   help="share of poses near a bifurcation looking part of the way into a "
+                        "child, as while turning into it (default 0.25, PoseConfig's; 0: "
+                        "poses along the centerline only)")
     p.add_argument("--no-augment", action="store_true",
                    help="plain renderer appearance (no domain randomisation, no lens distortion)")
     p.add_argument("--no-reshape", action="store_true",

@@ -63,8 +63,10 @@ from app.pipeline.render import CameraModel, EndoscopeRenderer
 
 OUT = Path(__file__).resolve().parent / "out"
 SIM_CAMERA = CameraModel(224, 224, math.radians(60))  # the simulator's default camera
-#: Held-out poses in the airways the traversal drives: generations 0-3 only.
-MAIN_AIRWAYS = PoseConfig(generation_weights=(1.0, 1.0, 1.0, 1.0), deeper_weight=0.0)
+#: Held-out poses in the airways the traversal drives: generations 0-3 only, along the
+#: centerline without turn poses (the same poses as every earlier run of this benchmark).
+MAIN_AIRWAYS = PoseConfig(generation_weights=(1.0, 1.0, 1.0, 1.0), deeper_weight=0.0,
+                          turn_fraction=0.0)
 LABEL_KEYS = ("is_vis", "sub_vis", "position_mm", "direction")
 
 

@@ -287,9 +287,11 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert ds.manifest["generator"]["poses"]["deeper_weight"] == PoseConfig().deeper_weight
     only_main = tmp_path / "ds_main"
     assert main([*common[:3], str(only_main), *common[4:], "--n", "2",
-                 "--deeper-weight", "0", "--tube-fraction", "0.25"]) == 0
+                 "--deeper-weight", "0", "--tube-fraction", "0.25", "--turn-fraction", "0"]) == 0
     generator = open_dataset(only_main).manifest["generator"]
     assert generator["poses"]["deeper_weight"] == 0.0
+    assert generator["poses"]["turn_fraction"] == 0.0
+    assert ds.manifest["generator"]["poses"]["turn_fraction"] == PoseConfig().turn_fraction > 0
     assert generator["shape"]["tubes"]["fraction"] == 0.25
     assert ds.manifest["generator"]["shape"]["tubes"]["fraction"] == TubeConfig().fraction
     with pytest.raises(SystemExit):

@@ -73,6 +73,18 @@ class PoseConfig:
         Chance of looking proximally instead. 0 by default: the scope is advanced distally and
         its camera looks along its tip, so a retrograde view of the main airways does not occur
         in the traversal (the labels would be valid for one).
+    turn_fraction : float
+        Chance that a pose is a *turn*: the camera near a bifurcation, looking part of the way
+        from the parent's direction to a child's, as the scope looks while it turns into that
+        child. The child is drawn with the branch weights; the camera lies on the centerline
+        from ``turn_before_mm`` before the child's first point (in the parent) to
+        ``turn_after_mm`` after it (in the child), offset and tilted as any pose; the view axis
+        turns from the parent's end direction toward the child's start direction (each
+        averaged over ``tangent_window_mm``, the child's over twice that) by a uniform share
+        of the angle between them, at most ``1 + s / turn_before_mm`` of it at ``s`` mm before
+        the bifurcation (at least a quarter). Poses along the centerline alone look along it,
+        so a sharp side branch such as a right upper lobe is seldom seen from where the scope
+        must turn into it (0.25 by default; 0 draws exactly the poses of before).
     """
 
     generation_weights: tuple[float, ...] = (2.0, 1.0, 1.0, 1.0)
@@ -84,6 +96,9 @@ class PoseConfig:
     view_max_rad: float = math.radians(40.0)
     retrograde_fraction: float = 0.0
     tangent_window_mm: float = 3.0
+    turn_fraction: float = 0.25
+    turn_before_mm: float = 12.0
+    turn_after_mm: float = 6.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_offset_fraction < 1:
@@ -96,6 +111,10 @@ class PoseConfig:
             raise ValueError("view_sigma_rad must be >= 0 and view_max_rad in [0, pi/2)")
         if min(self.generation_weights, default=0) < 0 or self.deeper_weight < 0:
             raise ValueError("generation weights must be non-negative")
+        if not 0 <= self.turn_fraction <= 1:
+            raise ValueError(f"turn_fraction must be in [0, 1], got {self.turn_fraction}")
+        if self.turn_before_mm < 0 or self.turn_after_mm < 0:
+            raise ValueError("turn_before_mm and turn_after_mm must be non-negative")
 
 
 @dataclass(frozen=True)
@@ -108,6 +127,7 @@ class SampledPose:
     offset_mm: float
     tilt_rad: float
     retrograde: bool
+    turn: bool = False
 
 
 def camera_pose(position_ct: NDArray, forward_ct: NDArray, roll_rad: float) -> NDArray[np.float64]:
@@ -154,6 +174,88 @@ def branch_weights(tree: AirwayTree, config: PoseConfig, max_airways: int = MAX_
     return w / w.sum()
 
 
+def _unit(v: NDArray) -> NDArray[np.float64] | None:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else None
+
+
+def _slerp(a: NDArray, b: NDArray, u: float) -> NDArray[np.float64]:
+    """The unit vector ``u`` of the way from unit ``a`` to unit ``b`` along the great circle."""
+    omega = math.acos(float(np.clip(np.dot(a, b), -1.0, 1.0)))
+    if omega < 1e-6:
+        return a.copy()
+    if math.pi - omega < 1e-6:  # opposite: any great circle will do
+        b = np.asarray(_perpendicular_basis(a)[0])
+        omega = math.pi / 2
+        u *= 2
+    v = (math.sin((1 - u) * omega) * a + math.sin(u * omega) * b) / math.sin(omega)
+    return v / np.linalg.norm(v)
+
+
+def _place(br, i: int, axis: NDArray, rng: np.random.Generator, cfg: PoseConfig,
+           signed_distance: SignedDistance | None, retrograde_fraction: float,
+           turn: bool = False) -> SampledPose | None:
+    """Offset, tilt and roll a camera at point ``i`` of branch ``br`` looking about ``axis``
+    (the offset is perpendicular to ``axis``); None when no offset keeps the clearance."""
+    u, v = _perpendicular_basis(axis)
+    r = float(br.radii[i])
+    clearance = min(cfg.wall_clearance_mm, r / 2)
+    phi = rng.uniform(0, 2 * math.pi)
+    offset = cfg.max_offset_fraction * math.sqrt(rng.random()) * max(r - clearance, 0.0)
+    tilt = abs(rng.normal(0.0, cfg.view_sigma_rad)) if cfg.view_sigma_rad > 0 else 0.0
+    while tilt > cfg.view_max_rad:
+        tilt = abs(rng.normal(0.0, cfg.view_sigma_rad))
+    psi = rng.uniform(0, 2 * math.pi)
+    roll = rng.uniform(0, 2 * math.pi)
+    retro = bool(rng.random() < retrograde_fraction)
+    radial = math.cos(phi) * u + math.sin(phi) * v
+    position = None
+    for _halving in range(6):
+        cand = br.points[i] + offset * radial
+        if signed_distance is None or signed_distance(cand[None])[0] <= -clearance:
+            position = cand
+            break
+        offset = offset / 2 if _halving < 4 else 0.0
+    if position is None:
+        return None
+    ax = -axis if retro else axis
+    forward = math.cos(tilt) * ax + math.sin(tilt) * (math.cos(psi) * u + math.sin(psi) * v)
+    return SampledPose(camera_pose(position, forward, roll), br.id, i, float(offset),
+                       float(tilt), retro, turn)
+
+
+def _mean_direction(tangents: NDArray, fallback: NDArray) -> NDArray[np.float64]:
+    d = _unit(np.asarray(tangents, dtype=np.float64).sum(axis=0))
+    return fallback if d is None else d
+
+
+def _turn_pose(tree: AirwayTree, rng: np.random.Generator, cfg: PoseConfig,
+               p_branch: NDArray, signed_distance: SignedDistance | None) -> SampledPose | None:
+    """A camera turning from a parent into a child (see ``PoseConfig.turn_fraction``)."""
+    w = np.array([p_branch[b.id] if b.parent_id is not None and b.parent_id >= 0 else 0.0
+                  for b in tree.branches])
+    if w.sum() <= 0:
+        return None
+    child = tree[int(rng.choice(len(w), p=w / w.sum()))]
+    parent = tree[child.parent_id]
+    s = rng.uniform(-cfg.turn_before_mm, cfg.turn_after_mm)
+    br = parent if s < 0 else child
+    step = br.length_mm / max(len(br.points) - 1, 1)
+    if s < 0:
+        i = max(len(br.points) - 1 + int(round(s / max(step, 1e-6))), 0)
+    else:
+        i = min(int(round(s / max(step, 1e-6))), len(br.points) - 1)
+    n = max(int(round(cfg.tangent_window_mm / max(step, 1e-6))), 1)
+    pd = _mean_direction(parent.tangents[-n:], parent.tangents[-1])
+    cn = max(int(round(2 * cfg.tangent_window_mm / max(child.length_mm / max(
+        len(child.points) - 1, 1), 1e-6))), 1)
+    cd = _mean_direction(child.tangents[:cn], child.tangents[0])
+    share = max(0.25, min(1.0, 1.0 + s / cfg.turn_before_mm)) if cfg.turn_before_mm > 0 \
+        else 1.0
+    axis = _slerp(pd, cd, float(rng.uniform(0.0, share)))
+    return _place(br, i, axis, rng, cfg, signed_distance, 0.0, turn=True)
+
+
 def sample_pose(tree: AirwayTree, rng: np.random.Generator, config: PoseConfig | None = None, *,
                 signed_distance: SignedDistance | None = None,
                 weights: NDArray | None = None, max_tries: int = 50) -> SampledPose:
@@ -162,40 +264,24 @@ def sample_pose(tree: AirwayTree, rng: np.random.Generator, config: PoseConfig |
     ``signed_distance`` maps (N, 3) LPS points to mm (negative inside the lumen); without it
     only the tree radius bounds the offset. An offset that fails the clearance is halved (down
     to the axis); a centerline point that fails it is redrawn, ``max_tries`` times at most.
+    With ``turn_fraction`` 0 no extra random number is drawn: the poses are those of before.
     """
     cfg = config or PoseConfig()
     p_branch = branch_weights(tree, cfg) if weights is None else weights
     for _ in range(max_tries):
+        if cfg.turn_fraction > 0 and rng.random() < cfg.turn_fraction:
+            pose = _turn_pose(tree, rng, cfg, p_branch, signed_distance)
+            if pose is not None:
+                return pose
+            continue
         br = tree[int(rng.choice(len(p_branch), p=p_branch))]
         i = int(rng.integers(len(br.points)))
         half = max(int(round(cfg.tangent_window_mm / 0.5)), 0)
         t = br.tangents[max(i - half, 0): i + half + 1].sum(axis=0)
         t = t / np.linalg.norm(t) if np.linalg.norm(t) > 1e-9 else br.tangents[i]
-        u, v = _perpendicular_basis(t)
-        r = float(br.radii[i])
-        clearance = min(cfg.wall_clearance_mm, r / 2)
-        phi = rng.uniform(0, 2 * math.pi)
-        offset = cfg.max_offset_fraction * math.sqrt(rng.random()) * max(r - clearance, 0.0)
-        tilt = abs(rng.normal(0.0, cfg.view_sigma_rad)) if cfg.view_sigma_rad > 0 else 0.0
-        while tilt > cfg.view_max_rad:
-            tilt = abs(rng.normal(0.0, cfg.view_sigma_rad))
-        psi = rng.uniform(0, 2 * math.pi)
-        roll = rng.uniform(0, 2 * math.pi)
-        retro = bool(rng.random() < cfg.retrograde_fraction)
-        radial = math.cos(phi) * u + math.sin(phi) * v
-        position = None
-        for _halving in range(6):
-            cand = br.points[i] + offset * radial
-            if signed_distance is None or signed_distance(cand[None])[0] <= -clearance:
-                position = cand
-                break
-            offset = offset / 2 if _halving < 4 else 0.0
-        if position is None:
-            continue
-        axis = -t if retro else t
-        forward = math.cos(tilt) * axis + math.sin(tilt) * (math.cos(psi) * u + math.sin(psi) * v)
-        return SampledPose(camera_pose(position, forward, roll), br.id, i, float(offset),
-                           float(tilt), retro)
+        pose = _place(br, i, t, rng, cfg, signed_distance, cfg.retrograde_fraction)
+        if pose is not None:
+            return pose
     raise DatasetError(f"no camera pose inside the lumen after {max_tries} tries: the tree's "
                        "centerline lies outside the lumen mesh (is the mesh from the same plan?)")
 

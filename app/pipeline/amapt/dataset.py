@@ -1,7 +1,8 @@
 """AMAPT training data: rendered endoluminal frames with per-airway labels (paper section II-A).
 
 Each frame is a virtual bronchoscopy of the plan's lumen mesh from a camera pose drawn inside
-the lumen (:class:`PoseConfig`), given a randomised appearance (:class:`AppearanceConfig`), and
+the lumen (:class:`PoseConfig`: along the centerline, or turning into a child near a
+bifurcation), given a randomised appearance (:class:`AppearanceConfig`), and
 labelled for every airway id ``0 .. A-1`` (``A = 300``; ids at or above the tree's branch count
 are all zeros and ``branch_exists`` is False for them).
 

@@ -195,13 +195,19 @@ def test_lens_distortion_round_trip_and_labels(straight):
     np.testing.assert_allclose(bent.ref_px[1], lens.distort_px(plain.ref_px[1:2])[0], atol=1e-9)
 
 
+def _draw_poses(scene, cfg: PoseConfig, n: int, seed: int):
+    """``n`` poses drawn in ``scene`` (kept inside its mesh), the rng, the signed distance and
+    the camera positions."""
+    sdf = mesh_signed_distance(scene.vertices_ct, scene.faces)
+    rng = np.random.default_rng(seed)
+    poses = [sample_pose(scene.tree, rng, cfg, signed_distance=sdf) for _ in range(n)]
+    return poses, rng, sdf, np.array([p.ct_T_cam[:3, 3] for p in poses])
+
+
 def test_poses_stay_inside_the_lumen(bifurcation):
     scene, cones = bifurcation
-    sdf = mesh_signed_distance(scene.vertices_ct, scene.faces)
-    rng = np.random.default_rng(3)
-    cfg = PoseConfig(max_offset_fraction=0.95, wall_clearance_mm=1.0)
-    poses = [sample_pose(scene.tree, rng, cfg, signed_distance=sdf) for _ in range(150)]
-    pos = np.array([p.ct_T_cam[:3, 3] for p in poses])
+    cfg = PoseConfig(max_offset_fraction=0.95, wall_clearance_mm=1.0, turn_fraction=0.0)
+    poses, rng, sdf, pos = _draw_poses(scene, cfg, 150, 3)
     assert union_sdf(pos, cones).max() < -0.8  # 1 mm clearance, less the mesh's facets
     assert {p.branch_id for p in poses} == {0, 1, 2}
     for p in poses:
@@ -213,6 +219,42 @@ def test_poses_stay_inside_the_lumen(bifurcation):
         retro.point_index] < 0
     only_trachea = PoseConfig(generation_weights=(1.0,), deeper_weight=0.0)
     assert {sample_pose(scene.tree, rng, only_trachea).branch_id for _ in range(20)} == {0}
+
+
+@pytest.fixture(scope="module")
+def side_branch():
+    """Trachea 0 along +z to z = 30 (r 5 mm); child 1 leaves at 90 deg along +x, child 2
+    goes straight on (r 3 mm): a right-upper-lobe-like turn."""
+    end = (0, 0, 30)
+    return _scene([((0, 0, 0), end), (end, (20, 0, 30)), (end, (0, 0, 50))], [None, 0, 0],
+                  [5.0, 3.0, 3.0])
+
+
+def test_turn_poses_look_from_the_parent_toward_the_child_near_the_bifurcation(side_branch):
+    scene, cones = side_branch
+    cfg = PoseConfig(turn_fraction=1.0, view_sigma_rad=0.0, wall_clearance_mm=1.0)
+    poses, rng, sdf, pos = _draw_poses(scene, cfg, 200, 4)
+    assert all(p.turn for p in poses)
+    fwd = np.array([p.ct_T_cam[:3, 2] for p in poses])
+    assert union_sdf(pos, cones).max() < -0.8  # inside, with the clearance
+    # how far the centerline point lies from the bifurcation (before it, or after it)
+    along = np.array([np.linalg.norm(scene.tree[p.branch_id].points[p.point_index] - (0, 0, 30))
+                      for p in poses])
+    in_parent = np.array([p.branch_id == 0 for p in poses])
+    assert along[in_parent].max() <= cfg.turn_before_mm + 0.5
+    assert along[~in_parent].max() <= cfg.turn_after_mm + 0.5
+    # no tilt: every view lies between +z (the parent) and one child's direction
+    assert np.all(fwd[:, 1] == pytest.approx(0.0, abs=1e-9)) and np.all(fwd[:, 0] >= -1e-9)
+    sideways = np.degrees(np.arctan2(fwd[:, 0], fwd[:, 2]))
+    assert sideways.max() > 75  # turning into the side branch: nearly along +x
+    far = in_parent & (along > 9.0)  # 9 mm before it: at most a quarter of the turn
+    assert far.any() and sideways[far].max() <= 90 * 0.25 + 1e-6
+    # a pose of the plain kind still looks along its branch
+    plain = sample_pose(scene.tree, rng, replace(cfg, turn_fraction=0.0), signed_distance=sdf)
+    assert not plain.turn
+    assert plain.ct_T_cam[:3, 2] @ scene.tree[plain.branch_id].tangents[plain.point_index] > 0.99
+    with pytest.raises(ValueError, match="turn_fraction"):
+        PoseConfig(turn_fraction=1.5)
 
 
 def test_branch_weights_follow_generation_and_square_root_of_length(bifurcation):
