@@ -212,13 +212,17 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
                phantom_dir: str | os.PathLike | None = None,
                anatomy: tuple[Anatomy, PhantomTruth | None] | None = None,
                perceiver: Perceiver | None = None,
-               progress: Callable[[AutopilotStatus], None] | None = None) -> SurveyResult:
+               progress: Callable[[AutopilotStatus], None] | None = None,
+               wrap_perceiver: Callable[[Perceiver, SimWorld], Perceiver] | None = None
+               ) -> SurveyResult:
     """One whole survey headless (as fast as possible) recorded into the new folder ``out_dir``.
 
     The autopilot drives until done, aborted or its time limit; the EM samples are then
     registered with DA-ICP and ``registration.json`` written (the ``spreg register`` format).
     ``ground_truth.json`` holds the simulator's truth (``ct_T_em``, the true tip path, the six
-    evaluation targets in ``ct``); nothing in the survey reads it.
+    evaluation targets in ``ct``); nothing in the survey reads it. ``wrap_perceiver`` (for
+    diagnostics, e.g. ``bench/drive_perception.py``) wraps the perceiver, given the simulated
+    world, before the drive starts.
     """
     from app.pipeline.registration_io import result_to_dict
     from app.sessions import SessionMeta, SessionRecorder
@@ -229,6 +233,8 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
                    anatomy=anatomy)
     world, dev = sim.world, sim.devices
     perc = perceiver or make_perceiver(cfg.perceiver, plan, world, model_path=cfg.model_path)
+    if wrap_perceiver is not None:
+        perc = wrap_perceiver(perc, world)
     route = plan_route(plan.tree, cfg.landmarks)
     meta = SessionMeta(case_id=case_id, plan_id=plan_id, extra={
         "simulated": True, "sim_seed": cfg.seed, "perceiver": cfg.perceiver,

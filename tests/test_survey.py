@@ -58,3 +58,36 @@ def test_traverse_refuses_without_sim_and_never_overwrites(small_plan, tmp_path,
     assert main(["traverse", "--plan", str(small_plan), "--sim", "--perceiver", "oracle",
                  "--out", str(tmp_path / "taken")]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_a_wrapped_perceiver_sees_the_world_and_drives(small_plan, tmp_path):
+    """``wrap_perceiver`` (diagnostics) gets the perceiver and the simulated world; what the
+    wrapper returns is what the controller sees."""
+    from dataclasses import replace
+
+    from app.devices.sim.world import SimWorld
+    from app.survey import SurveyConfig, run_survey
+
+    plan = load_plan(small_plan)
+    calls: list[float] = []
+
+    class Counting:
+        def __init__(self, inner, world):
+            assert isinstance(world, SimWorld)
+            self.inner, self.world = inner, world
+
+        def predict(self, image, t_s, frame_index):
+            calls.append(self.world.t_s)
+            return self.inner.predict(image, t_s, frame_index)
+
+    class Blind(Counting):
+        def predict(self, image, t_s, frame_index):
+            p = super().predict(image, t_s, frame_index)
+            return replace(p, p_visible=np.zeros_like(p.p_visible))
+
+    cfg = SurveyConfig(seed=1, perceiver="oracle", landmarks=("RMB",), record_video=False)
+    seen = run_survey(plan, tmp_path / "seen", cfg, wrap_perceiver=Counting)
+    assert seen.completed and len(calls) >= seen.status.n_frames > 20
+    calls.clear()
+    blind = run_survey(plan, tmp_path / "blind", cfg, wrap_perceiver=Blind)
+    assert not blind.completed and "lost" in (blind.status.reason or "") and calls

@@ -16,7 +16,9 @@ knows no device) and returns a command:
   the robot); slower when the reference point is far off the axis;
 - *switch* to the next airway on the route when the current airway's distal bifurcation is
   visible and nearer than ``switch_mm`` (the paper's d, 40 mm) and the next airway is visible;
-- *search*: when the current airway's reference point is lost, retract until it is seen again.
+- *search*: when the current airway's reference point is lost, retract until it is seen again
+  (the survey ends when it is not seen again within ``max_search_mm`` of retraction or
+  ``max_search_s``, e.g. with the scope already fully retracted).
   Seen and lost have two thresholds (hysteresis): an airway comes into view at
   ``visible_threshold`` and, while the scope advances in it, stays in view until its
   probability falls below ``lost_threshold`` for ``lost_after_s``, so a probability that
@@ -147,6 +149,7 @@ class ControllerConfig:
     stuck_backoff_mm: float = 6.0
     max_stuck: int = 5
     max_search_mm: float = 60.0
+    max_search_s: float = 20.0
     waypoint_depth: int = 2
     waypoint_pass_mm: float = 3.0
     max_contacts: int = 12
@@ -175,6 +178,7 @@ class _State:
     resume_mode: Mode = Mode.ADVANCE
     backoff_to_mm: float = 0.0
     search_from_mm: float = 0.0
+    search_since_s: float = 0.0
     stuck_count: int = 0
     contact_count: int = 0
     reached: list[str] = field(default_factory=list)
@@ -371,12 +375,16 @@ class TraversalController:
             elif s.search_from_mm - robot.insertion_mm > cfg.max_search_mm:
                 return self.abort(f"lost {self.route.names.get(cur, cur)} for "
                                   f"{cfg.max_search_mm:g} mm of retraction")
+            elif pred.t_s - s.search_since_s > cfg.max_search_s:  # e.g. fully retracted
+                return self.abort(f"lost {self.route.names.get(cur, cur)} for "
+                                  f"{cfg.max_search_s:g} s of searching")
             else:
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
         if not seen:
             if pred.t_s - s.last_seen_s >= cfg.lost_after_s:
                 s.mode = Mode.SEARCH
                 s.search_from_mm = robot.insertion_mm
+                s.search_since_s = pred.t_s
                 events.append(("lost", f"{self.route.names.get(cur, cur)} out of view: "
                                        "retracting"))
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)

@@ -128,6 +128,13 @@ def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search():
     c.step(prediction(1.0, {}), reading(1.0, 9.0))
     out = c.step(prediction(1.1, {}), reading(1.1, -12.0))  # 21 mm retracted, still lost
     assert out.mode == Mode.ABORTED and "lost" in out.events[-1][1]
+    # at the start, nothing to retract: the search ends after max_search_s instead
+    c = TraversalController(tree, plan_route(tree), replace(cfg, max_search_s=5.0))
+    c.step(prediction(0.0, {}), reading(0.0, 0.0))
+    assert c.step(prediction(0.4, {}), reading(0.4, 0.0)).mode == Mode.SEARCH
+    assert c.step(prediction(5.3, {}), reading(5.3, 0.0)).mode == Mode.SEARCH
+    out = c.step(prediction(5.5, {}), reading(5.5, 0.0))
+    assert out.mode == Mode.ABORTED and "5 s of searching" in out.events[-1][1]
 
 
 def test_seen_and_lost_have_two_thresholds():
