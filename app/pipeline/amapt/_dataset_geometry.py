@@ -225,8 +225,14 @@ def _place(br, i: int, axis: NDArray, rng: np.random.Generator, cfg: PoseConfig,
 
 
 def _mean_direction(tangents: NDArray, fallback: NDArray) -> NDArray[np.float64]:
+    """The unit mean of ``tangents``, or ``fallback`` where they cancel."""
     d = _unit(np.asarray(tangents, dtype=np.float64).sum(axis=0))
     return fallback if d is None else d
+
+
+def _point_step(br) -> float:
+    """Mean spacing of a branch's centerline points (mm)."""
+    return max(br.length_mm / max(len(br.points) - 1, 1), 1e-6)
 
 
 def _turn_pose(tree: AirwayTree, rng: np.random.Generator, cfg: PoseConfig,
@@ -240,15 +246,11 @@ def _turn_pose(tree: AirwayTree, rng: np.random.Generator, cfg: PoseConfig,
     parent = tree[child.parent_id]
     s = rng.uniform(-cfg.turn_before_mm, cfg.turn_after_mm)
     br = parent if s < 0 else child
-    step = br.length_mm / max(len(br.points) - 1, 1)
-    if s < 0:
-        i = max(len(br.points) - 1 + int(round(s / max(step, 1e-6))), 0)
-    else:
-        i = min(int(round(s / max(step, 1e-6))), len(br.points) - 1)
-    n = max(int(round(cfg.tangent_window_mm / max(step, 1e-6))), 1)
+    k = int(round(s / _point_step(br)))
+    i = max(len(br.points) - 1 + k, 0) if s < 0 else min(k, len(br.points) - 1)
+    n = max(int(round(cfg.tangent_window_mm / _point_step(parent))), 1)
     pd = _mean_direction(parent.tangents[-n:], parent.tangents[-1])
-    cn = max(int(round(2 * cfg.tangent_window_mm / max(child.length_mm / max(
-        len(child.points) - 1, 1), 1e-6))), 1)
+    cn = max(int(round(2 * cfg.tangent_window_mm / _point_step(child))), 1)
     cd = _mean_direction(child.tangents[:cn], child.tangents[0])
     share = max(0.25, min(1.0, 1.0 + s / cfg.turn_before_mm)) if cfg.turn_before_mm > 0 \
         else 1.0
@@ -277,8 +279,7 @@ def sample_pose(tree: AirwayTree, rng: np.random.Generator, config: PoseConfig |
         br = tree[int(rng.choice(len(p_branch), p=p_branch))]
         i = int(rng.integers(len(br.points)))
         half = max(int(round(cfg.tangent_window_mm / 0.5)), 0)
-        t = br.tangents[max(i - half, 0): i + half + 1].sum(axis=0)
-        t = t / np.linalg.norm(t) if np.linalg.norm(t) > 1e-9 else br.tangents[i]
+        t = _mean_direction(br.tangents[max(i - half, 0): i + half + 1], br.tangents[i])
         pose = _place(br, i, t, rng, cfg, signed_distance, cfg.retrograde_fraction)
         if pose is not None:
             return pose
