@@ -26,6 +26,10 @@ tree (the same airways on a surface that is not the plan's). From one to the nex
 difference to the benchmark's frames is added: the camera's look, its texture, the true
 anatomy; the tube model tells a surface the network learned from airways it learned.
 
+``--turn-fraction F`` makes that share of the held-out poses turn poses (near a bifurcation,
+looking part of the way into a child, as while the robot turns into it); the default 0 keeps
+the benchmark's poses, the same as every earlier run.
+
 Labels use the pinhole field of view; the simulated camera's barrel distortion shows a little
 more near the corners, so an airway seen only there counts as not visible.
 """
@@ -33,6 +37,7 @@ more near the corners, so an airway seen only there counts as not visible.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
@@ -78,33 +83,36 @@ def _phantom():
     return truth, anatomy_from_phantom(truth).mesh
 
 
-def held_out_poses(n: int, seed: int, tree, signed_distance) -> list:
+def held_out_poses(n: int, seed: int, tree, signed_distance,
+                   poses: PoseConfig = MAIN_AIRWAYS) -> list:
     """``n`` camera poses inside the generation 0-3 airways of ``tree``, kept inside the
-    lumen by ``signed_distance`` (the true anatomy's)."""
-    return [sample_pose(tree, np.random.default_rng([seed, 2, k]), MAIN_AIRWAYS,
+    lumen by ``signed_distance`` (the true anatomy's); ``poses`` replaces the benchmark's
+    pose distribution (e.g. with turn poses)."""
+    return [sample_pose(tree, np.random.default_rng([seed, 2, k]), poses,
                         signed_distance=signed_distance) for k in range(n)]
 
 
 def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
-                    appearance: CameraAppearance | None = None) -> dict:
+                    appearance: CameraAppearance | None = None,
+                    poses: PoseConfig = MAIN_AIRWAYS) -> dict:
     """``n`` simulated-camera frames at held-out poses and their labels.
 
     ``tree`` gives the airway ids to label with (a plan's tree: the ids a plan-trained model
     uses); default the phantom's true tree. The camera sees the true anatomy unless ``mesh``
     (vertices, faces) replaces it; ``appearance`` replaces the camera's default look. The
-    poses depend only on ``n``, ``seed`` and ``tree``.
+    poses depend only on ``n``, ``seed``, ``tree`` and ``poses``.
     """
     truth, true_mesh = _phantom()
     tree = tree or truth.tree
     tv, tf = np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces)
-    poses = held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf))
+    camera_poses = held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf), poses)
     v, f = (tv, tf) if mesh is None else mesh
     sim = SimCameraCore(v, f, np.random.default_rng([seed, 1]), camera=SIM_CAMERA,
                         appearance=appearance)
     virtual = EndoscopeRenderer(v, f, camera=SIM_CAMERA)
     labeler = LabelMaker(tree, SIM_CAMERA)
     out: dict[str, list] = {k: [] for k in ("images", *LABEL_KEYS)}
-    for k, pose in enumerate(poses):
+    for k, pose in enumerate(camera_poses):
         out["images"].append(sim.render(pose.ct_T_cam, t_s=k / 30.0))
         lab = labeler(pose.ct_T_cam, virtual.render(pose.ct_T_cam).depth_mm)
         for key in LABEL_KEYS:
@@ -113,14 +121,15 @@ def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
                               labeler.max_airways)
 
 
-def training_renderer_frames(n: int, seed: int, scene: LumenScene) -> dict:
+def training_renderer_frames(n: int, seed: int, scene: LumenScene,
+                             poses: PoseConfig = MAIN_AIRWAYS) -> dict:
     """The held-out poses as the training renderer draws them on ``scene`` (a plan's: its own
     randomised look and lens), labelled the way training frames are."""
     truth, true_mesh = _phantom()
     sdf = mesh_signed_distance(np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces))
     gen = FrameGenerator(scene, DatasetConfig(camera=SIM_CAMERA))
     frames = [gen.render_at(pose, np.random.default_rng([seed, 3, k]))
-              for k, pose in enumerate(held_out_poses(n, seed, scene.tree, sdf))]
+              for k, pose in enumerate(held_out_poses(n, seed, scene.tree, sdf, poses))]
     data = {"images": np.stack([fr.image for fr in frames])}
     for key in LABEL_KEYS:
         data[key] = np.stack([getattr(fr.labels, key) for fr in frames])
@@ -141,19 +150,23 @@ def _tube_model(tree) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
 
-def domain_gap(model: Path, n: int, seed: int, plan_dir: Path) -> list[dict]:
+def domain_gap(model: Path, n: int, seed: int, plan_dir: Path,
+               poses: PoseConfig = MAIN_AIRWAYS) -> list[dict]:
     """One model on the same held-out poses shown five ways, from the training renderer to
     the benchmark's camera: where between them the scores are lost."""
     scene = LumenScene.from_plan(plan_dir)
     tree, planned = scene.tree, (scene.vertices_ct, scene.faces)
     ways = {
-        "training renderer, planned mesh": lambda: training_renderer_frames(n, seed, scene),
+        "training renderer, planned mesh": lambda: training_renderer_frames(n, seed, scene, poses),
         "camera without mottling, planned mesh": lambda: held_out_frames(
-            n, seed, tree, mesh=planned, appearance=CameraAppearance(texture_contrast=0.0)),
-        "camera, planned mesh": lambda: held_out_frames(n, seed, tree, mesh=planned),
+            n, seed, tree, mesh=planned, appearance=CameraAppearance(texture_contrast=0.0),
+            poses=poses),
+        "camera, planned mesh": lambda: held_out_frames(n, seed, tree, mesh=planned,
+                                                        poses=poses),
         "camera, tube model of the planned tree": lambda: held_out_frames(
-            n, seed, tree, mesh=_tube_model(tree)),
-        "camera, true anatomy (the benchmark)": lambda: held_out_frames(n, seed, tree),
+            n, seed, tree, mesh=_tube_model(tree), poses=poses),
+        "camera, true anatomy (the benchmark)": lambda: held_out_frames(n, seed, tree,
+                                                                        poses=poses),
     }
     return [{"variant": name, **evaluate(model, make())} for name, make in ways.items()]
 
@@ -233,6 +246,9 @@ def main() -> None:
                     help="also score --model on the same poses drawn by the training renderer "
                          "and by the camera on this plan's mesh, with and without its mottling "
                          "(where the held-out scores are lost; uses the plan's airway ids)")
+    ap.add_argument("--turn-fraction", type=float, default=0.0, metavar="F",
+                    help="share of held-out poses near a bifurcation looking part of the way "
+                         "into a child (default 0: the benchmark's poses, along the centerline)")
     ap.add_argument("--train", action="store_true", help="make both models first")
     ap.add_argument("--work", type=Path, default=cache_root() / "amapt_bench",
                     help="folder for --train's data set and models")
@@ -258,7 +274,10 @@ def main() -> None:
         from app.pipeline.airway_tree import AirwayTree
 
         tree = AirwayTree.load(args.tree)
-    data = held_out_frames(args.n, args.seed, tree)
+    if not 0.0 <= args.turn_fraction <= 1.0:
+        raise SystemExit(f"--turn-fraction {args.turn_fraction}: expected a share in [0, 1]")
+    poses = dataclasses.replace(MAIN_AIRWAYS, turn_fraction=args.turn_fraction)
+    data = held_out_frames(args.n, args.seed, tree, poses=poses)
     print(f"{args.n} held-out simulated-camera frames in {time.perf_counter() - t0:.0f} s; "
           f"{int(data['is_vis'][:, data['airways']].sum())} visible (frame, airway) pairs of "
           f"generations 0-3")
@@ -272,13 +291,14 @@ def main() -> None:
     gap = []
     if args.gap is not None:
         gap = domain_gap(Path(models.get("kl") or next(iter(models.values()))), args.n,
-                         args.seed, args.gap)
+                         args.seed, args.gap, poses)
         print("domain gap (same poses, the first model):")
         for r in gap:
             print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[1:5]))
     OUT.mkdir(exist_ok=True)
     report = {"held_out": {"n_frames": args.n, "seed": args.seed, "camera": "SimCameraCore "
                            "224 x 224 px, 60 deg", "poses": "inside generations 0-3",
+                           "turn_fraction": args.turn_fraction,
                            "airways": "generations 0-3"},
               "cpu": {"cores": os.cpu_count(), "load_average_1min": os.getloadavg()[0]},
               "acceptance": {"is_vis_f1": 0.90, "sub_vis_f1": 0.85,
