@@ -274,9 +274,10 @@ def main() -> None:
         from app.pipeline.airway_tree import AirwayTree
 
         tree = AirwayTree.load(args.tree)
-    if not 0.0 <= args.turn_fraction <= 1.0:
-        raise SystemExit(f"--turn-fraction {args.turn_fraction}: expected a share in [0, 1]")
-    poses = dataclasses.replace(MAIN_AIRWAYS, turn_fraction=args.turn_fraction)
+    try:  # PoseConfig checks the share
+        poses = dataclasses.replace(MAIN_AIRWAYS, turn_fraction=args.turn_fraction)
+    except ValueError as e:
+        raise SystemExit(f"--turn-fraction: {e}") from None
     data = held_out_frames(args.n, args.seed, tree, poses=poses)
     print(f"{args.n} held-out simulated-camera frames in {time.perf_counter() - t0:.0f} s; "
           f"{int(data['is_vis'][:, data['airways']].sum())} visible (frame, airway) pairs of "
