@@ -318,7 +318,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         epochs=args.epochs, batch_size=args.batch, lr=args.lr, backbone=args.backbone,
         image_size=(args.size, args.size), kl=not args.no_kl, seed=args.seed, half=args.half,
         time_budget_s=None if args.time_budget is None else 60.0 * args.time_budget,
-        device=args.device, lr_schedule=args.schedule,
+        max_steps=args.max_steps, device=args.device, lr_schedule=args.schedule,
         init_weights=None if args.init is None else str(args.init))
     with tqdm(total=1000, desc="training", disable=args.quiet,
               bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}"
@@ -360,6 +360,9 @@ def _add_train_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue MODEL_DIR/checkpoint.pt")
     p.add_argument("--time-budget", type=float, metavar="MIN",
                    help="stop after this many minutes (checkpoint and model written)")
+    p.add_argument("--max-steps", type=int, metavar="N",
+                   help="stop after N optimizer steps in all (an ablation's equal share of "
+                        "training; the cosine rate falls over them)")
     p.add_argument("--half", action="store_true", help="write model.pt in float16")
     p.add_argument("--device", help="cpu, cuda, cuda:1... (default: CUDA when present)")
     p.add_argument("--tree", type=Path, metavar="TREE_JSON",

@@ -176,3 +176,18 @@ def test_bad_configs_are_refused():
         TrainConfig(lr_schedule="step")
     assert TrainConfig(kl=False).loss_weights.kl_weight == 0.0
     assert TrainConfig().loss_weights.kl_weight == 1.0
+
+
+def test_the_cli_stops_at_max_steps(tiny, tmp_path, capsys):
+    """``spreg train --max-steps N``: an ablation gets the same number of steps as its pair."""
+    from app.cli import main
+
+    _, ds = tiny
+    out = tmp_path / "m"
+    assert main(["train", str(ds.path), "--out", str(out), "--epochs", "3", "--batch", "9",
+                 "--size", "64", "--no-kl", "--max-steps", "4", "--device", "cpu",
+                 "--quiet"]) == 0
+    # 22 training frames in batches of 9: 3 steps an epoch; the 4th step is the 2nd epoch's 1st
+    assert "4 steps, 1 epochs" in capsys.readouterr().out
+    assert [e["step"] for e in json.loads((out / "history.json").read_text())["epochs"]] == [3]
+    assert (out / "model.pt").is_file()
