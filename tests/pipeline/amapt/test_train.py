@@ -188,6 +188,7 @@ def test_the_cli_stops_at_max_steps(tiny, tmp_path, capsys):
                  "--size", "64", "--no-kl", "--max-steps", "4", "--device", "cpu",
                  "--quiet"]) == 0
     # 22 training frames in batches of 9: 3 steps an epoch; the 4th step is the 2nd epoch's 1st
-    assert "4 steps, 1 epochs" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "4 steps, 1 epochs" in printed and "(max steps reached)" in printed
     assert [e["step"] for e in json.loads((out / "history.json").read_text())["epochs"]] == [3]
     assert (out / "model.pt").is_file()
