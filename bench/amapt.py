@@ -240,7 +240,9 @@ def main() -> None:
     ap.add_argument("--tree", type=Path, metavar="TREE_JSON",
                     help="airway ids the models were trained on (a plan's tree.json; default: "
                          "the phantom's true tree)")
-    ap.add_argument("--n", type=int, default=300, help="held-out frames (300)")
+    ap.add_argument("--n", type=int, default=1000,
+                    help="held-out frames (1000; on 200, about 400 visible pairs, the tenth "
+                         "model's isVis F1 is 0.890, on 300 0.874, on 1000 0.859)")
     ap.add_argument("--seed", type=int, default=2024, help="held-out pose seed (2024)")
     ap.add_argument("--gap", type=Path, metavar="PLAN_DIR",
                     help="also score --model on the same poses drawn by the training renderer "
