@@ -327,9 +327,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             bar.update(round(1000 * fraction) - bar.n)
             bar.set_postfix_str(message)  # one redraw per step (about a second on a CPU)
         res = train(config, ds, args.out, resume=args.resume, tree=tree, progress=progress)
-    why = ("" if not res.stopped_early else " (max steps reached)"
-           if args.max_steps is not None and res.steps >= args.max_steps
-           else " (time budget reached)")
+    why = ""
+    if res.stopped_early:  # by one of the two limits; the step count tells which
+        by_steps = config.max_steps is not None and res.steps >= config.max_steps
+        why = " (max steps reached)" if by_steps else " (time budget reached)"
     print(f"wrote {res.model_path}: {res.steps} steps, {res.epochs_done} epochs in "
           f"{res.wall_s / 60:.1f} min{why}")
     val = res.history[-1].get("val") if res.history else None

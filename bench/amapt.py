@@ -241,8 +241,8 @@ def main() -> None:
                     help="airway ids the models were trained on (a plan's tree.json; default: "
                          "the phantom's true tree)")
     ap.add_argument("--n", type=int, default=1000,
-                    help="held-out frames (1000; on 200, about 400 visible pairs, the tenth "
-                         "model's isVis F1 is 0.890, on 300 0.874, on 1000 0.859)")
+                    help="held-out frames (1000: fewer hold too few visible airways for a "
+                         "stable F1; see the README)")
     ap.add_argument("--seed", type=int, default=2024, help="held-out pose seed (2024)")
     ap.add_argument("--gap", type=Path, metavar="PLAN_DIR",
                     help="also score --model on the same poses drawn by the training renderer "

@@ -171,6 +171,10 @@ class TrainConfig:
                              f"{self.lr_schedule!r}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
         if self.checkpoint_every_steps < 1 or self.checkpoint_every_epochs < 1:
             raise ValueError("checkpoint_every_steps and checkpoint_every_epochs must be >= 1")
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))

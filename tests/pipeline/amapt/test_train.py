@@ -174,6 +174,10 @@ def test_bad_configs_are_refused():
         TrainConfig(lr=0)
     with pytest.raises(ValueError, match="lr_schedule"):
         TrainConfig(lr_schedule="step")
+    with pytest.raises(ValueError, match="max_steps"):
+        TrainConfig(max_steps=0)
+    with pytest.raises(ValueError, match="time_budget_s"):
+        TrainConfig(time_budget_s=-60.0)
     assert TrainConfig(kl=False).loss_weights.kl_weight == 0.0
     assert TrainConfig().loss_weights.kl_weight == 1.0
 
