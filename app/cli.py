@@ -243,6 +243,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _given_poses(args: argparse.Namespace):
+    """``--poses`` files as a :class:`GivenPoses` (None without them)."""
+    if not args.poses:
+        return None
+    from app.pipeline.amapt.given_poses import GivenPoses, load_poses
+
+    ct_T_cam, source = load_poses(*args.poses)
+    return GivenPoses(ct_T_cam, args.poses_fraction, source=source)
+
+
 def cmd_dataset(args: argparse.Namespace) -> int:
     import dataclasses
     import math
@@ -272,7 +282,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
             PoseConfig(), retrograde_fraction=args.retrograde,
             **({} if args.deeper_weight is None else {"deeper_weight": args.deeper_weight}),
             **({} if args.turn_fraction is None else {"turn_fraction": args.turn_fraction})),
-        appearance=AppearanceConfig(enabled=not args.no_augment))
+        appearance=AppearanceConfig(enabled=not args.no_augment),
+        given_poses=_given_poses(args))
     scene = LumenScene.from_plan(args.plan_dir)
     start = len(open_dataset(args.out)) if args.resume and (args.out / "manifest.json").exists() \
         else 0
@@ -629,6 +640,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tube-fraction", type=float, metavar="F",
                    help="share of the reshaped copies built on a tube model of the plan's tree "
                         "instead of its mesh (default 0.5, TubeConfig's; 0: the mesh only)")
+    p.add_argument("--poses", type=Path, nargs="+", metavar="NPZ",
+                   help="camera pose files (e.g. from bench/drive_perception.py --poses-out: "
+                        "the views an AMAPT-driven survey took) to draw a share of the frames "
+                        "from, each jittered")
+    p.add_argument("--poses-fraction", type=float, default=0.3, metavar="F",
+                   help="share of the frames from --poses (default 0.3)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted dataset in OUT (same plan, seed and options)")
     p.add_argument("--overwrite", action="store_true",

@@ -1,6 +1,7 @@
 """Diagnostic: how AMAPT's predictions differ from the truth along a real AMAPT-driven survey.
 
-``python bench/drive_perception.py --plan PLAN [--model PT] [--seed 0] [--time-limit 60]``
+``python bench/drive_perception.py --plan PLAN [--model PT] [--seed 0] [--time-limit 60]
+[--poses-out NPZ] [--expert-share BETA] [--session DIR]``
 drives one simulated survey with the AMAPT perceiver (as ``bench/traversal.py --drivers
 amapt``) and, at every camera frame, also asks the simulator's oracle (perfect labels from the
 true pose and the true anatomy) for the same frame. The poses are the ones the controller
@@ -13,6 +14,11 @@ steering uses, deg) and the median direction error (deg); the same again for the
 the true reference point within ``--near-mm`` (12 mm), where the controller decides to turn;
 and how often AMAPT sees the airway when the oracle does not (false positives, per frame).
 Writes ``bench/out/drive_perception.json`` (the per-frame records too).
+
+``--poses-out FILE`` also writes the true camera pose of every frame (for ``spreg dataset
+--poses``: training frames from the views a drive takes, DAgger-style), and ``--expert-share
+BETA`` lets the oracle drive that share of 1.5 s blocks (DAgger's mixed policy), so a drive gets
+past where AMAPT alone stops. ``--session DIR`` keeps the recorded session.
 
 This is how the right-upper-lobe failure was found (at the junction the models placed the
 main bronchus's end 5-10 mm too far ahead and the lobe's mouth too near the axis).
@@ -30,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from app.devices.sim.oracle import OraclePerceiver
+from app.pipeline.amapt.given_poses import save_poses
 from app.pipeline.plan import load_plan
 from app.pipeline.traversal import plan_route
 from app.survey import SurveyConfig, run_survey, simulated_patient
@@ -40,15 +47,26 @@ OUT = Path(__file__).resolve().parent / "out"
 class ComparingPerceiver:
     """Passes the driving perceiver's prediction on; records the oracle's beside it."""
 
-    def __init__(self, driving, world, tree, airways: list[int]) -> None:
+    def __init__(self, driving, world, tree, airways: list[int], expert_share: float = 0.0,
+                 block_s: float = 1.5, seed: int = 0) -> None:
         self.driving = driving
+        self.expert_share = expert_share
+        self.block_s = block_s
+        self._rng = np.random.default_rng(seed)
+        self._block = (-1, False)  # (index, the oracle drives)
         self.oracle = OraclePerceiver(world, tree)
+        self.world = world
         self.airways = airways
         self.frames: list[dict] = []
+        self.poses: list[np.ndarray] = []  # the true ct_T_cam of each frame
 
     def predict(self, image, t_s: float, frame_index: int):
         p = self.driving.predict(image, t_s, frame_index)
         o = self.oracle.predict(image, t_s, frame_index)
+        self.poses.append(self.world.true_ct_T_cam())
+        block = int(t_s // self.block_s)
+        if block != self._block[0]:
+            self._block = (block, bool(self._rng.random() < self.expert_share))
         rec: dict = {"t_s": float(t_s), "airways": {}}
         for i in self.airways:
             rec["airways"][i] = {
@@ -56,8 +74,9 @@ class ComparingPerceiver:
                 "vis": bool(o.p_visible[i] > 0.5), "sub": bool(o.p_sub_visible[i] > 0.5),
                 "ref": p.reference_cam_mm[i].tolist(), "ref_true": o.reference_cam_mm[i].tolist(),
                 "dir": p.direction_cam[i].tolist(), "dir_true": o.direction_cam[i].tolist()}
+        rec["expert"] = self._block[1]
         self.frames.append(rec)
-        return p
+        return o if self._block[1] else p
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -108,6 +127,15 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="simulator seed (case)")
     ap.add_argument("--time-limit", type=float, default=60.0, help="simulated s")
     ap.add_argument("--near-mm", type=float, default=12.0)
+    ap.add_argument("--poses-out", type=Path, metavar="NPZ",
+                    help="write the true camera pose of every frame (ct_T_cam, for "
+                         "'spreg dataset --poses': training frames from the poses a drive takes)")
+    ap.add_argument("--expert-share", type=float, default=0.0, metavar="BETA",
+                    help="share of 1.5 s blocks driven by the oracle instead of AMAPT (DAgger's "
+                         "mixed policy: the drive gets past where AMAPT alone stops and visits "
+                         "AMAPT's own states further on; default 0, AMAPT only)")
+    ap.add_argument("--session", type=Path,
+                    help="keep the recorded session here (default: a temporary folder)")
     args = ap.parse_args()
     plan = load_plan(args.plan)
     route = plan_route(plan.tree)
@@ -118,13 +146,16 @@ def main() -> None:
     taps: list[ComparingPerceiver] = []
 
     def wrap(perceiver, world):
-        taps.append(ComparingPerceiver(perceiver, world, plan.tree, airways))
+        taps.append(ComparingPerceiver(perceiver, world, plan.tree, airways,
+                                       args.expert_share, seed=args.seed))
         return taps[-1]
 
     with tempfile.TemporaryDirectory(prefix="spreg-drive-") as tmp:
-        res = run_survey(plan, Path(tmp) / "session", cfg, anatomy=simulated_patient(plan),
-                         wrap_perceiver=wrap)
+        res = run_survey(plan, args.session or Path(tmp) / "session", cfg,
+                         anatomy=simulated_patient(plan), wrap_perceiver=wrap)
     frames = taps[0].frames
+    if args.poses_out:
+        save_poses(args.poses_out, np.array(taps[0].poses), source=f"drive seed {args.seed}")
     print(f"survey: {res.status.state} ({res.status.reason or 'done'}), landmarks "
           f"{', '.join(res.status.landmarks_reached) or 'none'}, {len(frames)} frames")
     print(f"{'airway':9s} {'frames':>6s} {'recall':>6s} {'pos_mm':>6s} {'bias':>6s} "

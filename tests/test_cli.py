@@ -294,6 +294,22 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert ds.manifest["generator"]["poses"]["turn_fraction"] == PoseConfig().turn_fraction > 0
     assert generator["shape"]["tubes"]["fraction"] == 0.25
     assert ds.manifest["generator"]["shape"]["tubes"]["fraction"] == TubeConfig().fraction
+    # frames from given camera poses (a drive's): recorded in the manifest; a bad file refused
+    from app.pipeline.amapt.dataset import camera_pose
+    from app.pipeline.amapt.given_poses import save_poses
+
+    poses = np.stack([camera_pose(np.array([0.0, 1.0, z]), np.array([0.0, 0.3, 1.0]), 0.0)
+                      for z in (10.0, 20.0)])
+    save_poses(tmp_path / "drive.npz", poses, source="a drive")
+    given = tmp_path / "ds_given"
+    assert main([*common[:3], str(given), *common[4:], "--n", "4", "--poses",
+                 str(tmp_path / "drive.npz"), "--poses-fraction", "0.5"]) == 0
+    rec = open_dataset(given).manifest["generator"]["given_poses"]
+    assert rec["n"] == 2 and rec["fraction"] == 0.5 and rec["source"] == "a drive"
+    (tmp_path / "bad.npz").write_text("no poses")
+    assert main([*common[:3], str(tmp_path / "ds_bad"), *common[4:], "--n", "2", "--poses",
+                 str(tmp_path / "bad.npz")]) == 2
+    assert "bad.npz: not a pose file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["dataset", "--help"])
     assert "usage: spreg dataset" in capsys.readouterr().out

@@ -128,6 +128,7 @@ class SampledPose:
     tilt_rad: float
     retrograde: bool
     turn: bool = False
+    given: bool = False  # a jittered copy of a given pose (see .given_poses), not a draw
 
 
 def camera_pose(position_ct: NDArray, forward_ct: NDArray, roll_rad: float) -> NDArray[np.float64]:

@@ -62,6 +62,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from app import __version__
 from app.pipeline.airway_tree import AirwayTree
@@ -85,6 +86,7 @@ from app.pipeline.amapt._dataset_geometry import (
 )
 from app.pipeline.amapt._dataset_shape import ShapeConfig, draw_reshape, reshape_tree
 from app.pipeline.amapt._dataset_tubes import TubeConfig, draw_tube_mesh, tree_cones
+from app.pipeline.amapt.given_poses import GivenPoses, jitter_pose
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 from app.pipeline.render import CameraModel, EndoscopeRenderer, label_faces_by_branch
 from app.pipeline.surface import smooth_surface
@@ -144,6 +146,9 @@ class DatasetConfig:
     #: share of them start from a tube model of the tree instead of the mesh), so a network
     #: learns the airways' layout rather than one segmentation's exact shape and surface
     shape: ShapeConfig = field(default_factory=ShapeConfig)
+    #: a share of the frames from given camera poses (e.g. those an AMAPT-driven survey took,
+    #: see :mod:`.given_poses`), rendered from the plan's own mesh; None: every pose sampled
+    given_poses: GivenPoses | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_airways <= 4096:
@@ -153,11 +158,13 @@ class DatasetConfig:
 
     def generator_params(self) -> dict:
         """The JSON form written to (and compared from) the manifest."""
-        return json.loads(json.dumps({"frames_per_shard": self.frames_per_shard,
-                                      "poses": asdict(self.poses), "labels": asdict(self.labels),
-                                      "appearance": asdict(self.appearance),
-                                      "smooth_shading": self.smooth_shading,
-                                      "shape": asdict(self.shape)}))
+        params = {"frames_per_shard": self.frames_per_shard,
+                  "poses": asdict(self.poses), "labels": asdict(self.labels),
+                  "appearance": asdict(self.appearance),
+                  "smooth_shading": self.smooth_shading, "shape": asdict(self.shape)}
+        if self.given_poses is not None:  # absent otherwise: older manifests stay resumable
+            params["given_poses"] = self.given_poses.params()
+        return json.loads(json.dumps(params))
 
 
 def tree_sha256(tree: AirwayTree) -> str:
@@ -265,6 +272,9 @@ def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) 
     return LumenScene(reshape_tree(scene.tree, f), np.asarray(vertices), faces, scene.source)
 
 
+_GIVEN_CLEARANCE_MM = 0.3
+
+
 class FrameGenerator:
     """Renders and labels frames of one scene (builds the ray-casting structures once per
     scene shape: the plan's own, and with reshaping on one per ``frames_per_shape`` frames)."""
@@ -277,6 +287,22 @@ class FrameGenerator:
         self._shape_tools = self._plan_tools
         rays = cfg.camera.ray_directions()
         self._rays_z1 = (rays / rays[..., 2:]).astype(np.float32)
+        self._given = self._usable_given_poses()
+        points = [(b.id, k, p) for b in scene.tree.branches for k, p in enumerate(b.points)]
+        self._axis_ids = np.array([(i, k) for i, k, _ in points])
+        self._axis_kd = cKDTree(np.array([p for _, _, p in points]))
+
+    def _usable_given_poses(self) -> NDArray[np.float64] | None:
+        """The given cameras inside the plan's lumen (at least ``_GIVEN_CLEARANCE_MM`` from its
+        wall): a pose from a drive on another surface of the same airways can lie outside."""
+        given = self.config.given_poses
+        if given is None:
+            return None
+        ok = self._plan_tools.sdf(given.ct_T_cam[:, :3, 3]) <= -_GIVEN_CLEARANCE_MM
+        if not ok.any():
+            raise DatasetError(f"none of the {len(ok)} given camera poses lies inside the "
+                               "plan's lumen (are they in this plan's CT frame?)")
+        return given.ct_T_cam[ok]
 
     def _tools_for(self, seed: int, index: int) -> _SceneTools:
         shape = self.config.shape
@@ -296,9 +322,24 @@ class FrameGenerator:
         cfg = self.config
         tools = self._tools_for(seed, index)
         rng = np.random.default_rng([int(seed), int(index)])
+        if self._given is not None and rng.random() < cfg.given_poses.fraction:
+            return self._render(self._plan_tools, self._given_pose(rng), rng)
         pose = sample_pose(tools.scene.tree, rng, cfg.poses, signed_distance=tools.sdf,
                            weights=tools.weights)
         return self._render(tools, pose, rng)
+
+    def _given_pose(self, rng: np.random.Generator) -> SampledPose:
+        """A jittered copy of a random given pose, described against the nearest centerline
+        point (its branch, index, distance and the tilt from its tangent)."""
+        given, sdf = self.config.given_poses, self._plan_tools.sdf
+        base = self._given[int(rng.integers(len(self._given)))]
+        ct_T_cam = jitter_pose(base, rng, given,
+                               lambda p: bool(sdf(p[None])[0] <= -_GIVEN_CLEARANCE_MM))
+        dist, j = self._axis_kd.query(ct_T_cam[:3, 3])
+        bid, k = (int(v) for v in self._axis_ids[j])
+        tangent = self.scene.tree[bid].tangents[k]
+        tilt = math.acos(float(np.clip(ct_T_cam[:3, 2] @ tangent, -1.0, 1.0)))
+        return SampledPose(ct_T_cam, bid, k, float(dist), tilt, False, given=True)
 
     def render_at(self, pose: SampledPose, rng: np.random.Generator) -> DatasetFrame:
         """The frame of the plan's own scene at a given pose, its appearance drawn from ``rng``
