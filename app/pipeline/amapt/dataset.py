@@ -288,9 +288,10 @@ class FrameGenerator:
         rays = cfg.camera.ray_directions()
         self._rays_z1 = (rays / rays[..., 2:]).astype(np.float32)
         self._given = self._usable_given_poses()
-        points = [(b.id, k, p) for b in scene.tree.branches for k, p in enumerate(b.points)]
-        self._axis_ids = np.array([(i, k) for i, k, _ in points])
-        self._axis_kd = cKDTree(np.array([p for _, _, p in points]))
+        if self._given is not None:  # to describe a given pose by its nearest axis point
+            points = [(b.id, k, p) for b in scene.tree.branches for k, p in enumerate(b.points)]
+            self._axis_ids = np.array([(i, k) for i, k, _ in points])
+            self._axis_kd = cKDTree(np.array([p for _, _, p in points]))
 
     def _usable_given_poses(self) -> NDArray[np.float64] | None:
         """The given cameras inside the plan's lumen (at least ``_GIVEN_CLEARANCE_MM`` from its

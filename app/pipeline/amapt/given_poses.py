@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from app.pipeline.amapt._dataset_geometry import DatasetError
 from app.pipeline.atomic import write_bytes_atomic
+from app.pipeline.transforms import TransformError, check_transform, rotation_about_axis
 
 __all__ = ["GivenPoses", "PoseFileError", "jitter_pose", "load_poses", "save_poses"]
 
@@ -40,14 +41,11 @@ def _check(ct_T_cam: NDArray, where: str) -> NDArray[np.float64]:
     a = np.asarray(ct_T_cam, dtype=np.float64)
     if a.ndim != 3 or a.shape[1:] != (4, 4) or len(a) == 0:
         raise PoseFileError(f"{where}: ct_T_cam must be (N, 4, 4) with N >= 1, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise PoseFileError(f"{where}: ct_T_cam holds NaN or infinite values")
-    rot = a[:, :3, :3]
-    ortho = np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    if (ortho > 1e-4).any() or (np.linalg.det(rot) < 0).any() \
-            or np.abs(a[:, 3] - [0, 0, 0, 1]).max() > 1e-9:
-        raise PoseFileError(f"{where}: ct_T_cam holds {int((ortho > 1e-4).sum())} non-rigid "
-                            "transform(s)")
+    for k, m in enumerate(a):
+        try:
+            check_transform(m, f"ct_T_cam[{k}]")
+        except TransformError as e:
+            raise PoseFileError(f"{where}: {e}") from e
     return a
 
 
@@ -67,12 +65,11 @@ def load_poses(*paths: str | os.PathLike) -> tuple[NDArray[np.float64], str]:
     for p in paths:
         try:
             with np.load(p, allow_pickle=False) as z:
-                parts.append(_check(z["ct_T_cam"], str(p)))
+                ct_T_cam = z["ct_T_cam"]
                 sources.append(str(z["source"]) if "source" in z else Path(p).name)
         except (OSError, ValueError, KeyError) as e:
-            if isinstance(e, PoseFileError):
-                raise
             raise PoseFileError(f"{p}: not a pose file ({e})") from e
+        parts.append(_check(ct_T_cam, str(p)))
     return np.concatenate(parts), "; ".join(sources)
 
 
@@ -122,12 +119,6 @@ class GivenPoses:
                 "source": self.source}
 
 
-def _rotation(axis: NDArray, angle: float) -> NDArray[np.float64]:
-    """Rodrigues' rotation about a unit axis."""
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
-
-
 def jitter_pose(ct_T_cam: NDArray, rng: np.random.Generator, given: GivenPoses,
                 inside: Callable[[NDArray], bool]) -> NDArray[np.float64]:
     """One jittered copy of a camera: roll, tilt, then a shift that ``inside`` (a function of
@@ -135,11 +126,11 @@ def jitter_pose(ct_T_cam: NDArray, rng: np.random.Generator, given: GivenPoses,
     out = np.array(ct_T_cam, dtype=np.float64)
     rot = out[:3, :3]
     if given.random_roll:
-        rot = rot @ _rotation(np.array([0.0, 0.0, 1.0]), float(rng.uniform(-math.pi, math.pi)))
+        rot = rot @ rotation_about_axis([0.0, 0.0, 1.0], float(rng.uniform(-math.pi, math.pi)))
     tilt = abs(float(rng.normal(0.0, given.tilt_sigma_rad)))
     if tilt > 0:
         az = float(rng.uniform(-math.pi, math.pi))
-        rot = rot @ _rotation(np.array([math.cos(az), math.sin(az), 0.0]), tilt)
+        rot = rot @ rotation_about_axis([math.cos(az), math.sin(az), 0.0], tilt)
     out[:3, :3] = rot
     if given.position_sigma_mm > 0:
         for _ in range(5):

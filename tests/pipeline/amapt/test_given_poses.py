@@ -50,10 +50,10 @@ def test_pose_files_round_trip_and_bad_ones_are_refused(tmp_path):
     assert source == "drive seed 1; drive seed 2"
     bad = poses.copy()
     bad[0, :3, :3] *= 2.0  # a scaled rotation is no camera pose
-    with pytest.raises(PoseFileError, match="non-rigid"):
+    with pytest.raises(PoseFileError, match="not a proper rotation"):
         save_poses(tmp_path / "c.npz", bad)
     bad[0] = np.nan
-    with pytest.raises(PoseFileError, match="NaN"):
+    with pytest.raises(PoseFileError, match="non-finite"):
         save_poses(tmp_path / "c.npz", bad)
     (tmp_path / "d.npz").write_bytes(b"not a zip")
     with pytest.raises(PoseFileError, match="d.npz: not a pose file"):
