@@ -84,7 +84,7 @@ class AutopilotState:
     PAUSED = "paused"  # holding still; resume continues
     MANUAL = "manual"  # the operator drives (teleop)
     STOPPED = "stopped"  # emergency stop or watchdog: robot stopped; resume or stop
-    DONE = "done"  # every landmark reached
+    DONE = "done"  # the route ended: every landmark reached, or some given up
     ABORTED = "aborted"  # ended early (operator stop, time limit, controller, device error)
 
     FINISHED = frozenset({DONE, ABORTED})
@@ -135,6 +135,7 @@ class AutopilotStatus:
     last_prediction: AirwayPrediction | None
     last_command: RobotCommand | None
     robot: RobotState | None
+    landmarks_skipped: tuple[str, ...] = ()  # given up (the controller's "skip" events)
 
 
 class Autopilot:
@@ -323,7 +324,8 @@ class Autopilot:
                 elapsed_s=0.0 if self._t0 is None else now - self._t0, reason=self._reason,
                 n_em_samples=len(self._samples), n_frames=self._n_frames,
                 last_frame=self._last_frame, last_prediction=self._last_pred,
-                last_command=self._last_cmd, robot=self._robot_state)
+                last_command=self._last_cmd, robot=self._robot_state,
+                landmarks_skipped=tuple(c.landmarks_skipped))
 
     # --- the tick ------------------------------------------------------------------------------
     def tick(self) -> None:
@@ -396,7 +398,9 @@ class Autopilot:
         for kind, message in out.events:
             self._event(kind, message)
         if out.mode == Mode.DONE:
-            self._finish(AutopilotState.DONE, "every landmark reached", estop=False)
+            skipped = self.controller.landmarks_skipped
+            self._finish(AutopilotState.DONE, "every landmark reached" if not skipped else
+                         f"route ended; not reached: {', '.join(skipped)}", estop=False)
         elif out.mode == Mode.ABORTED:
             reason = next((m for k, m in out.events if k == "aborted"), "controller aborted")
             self._finish(AutopilotState.ABORTED, reason, estop=True)

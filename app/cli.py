@@ -421,7 +421,8 @@ def cmd_traverse(args: argparse.Namespace) -> int:
     st = res.status
     print(f"survey {st.state} in {st.elapsed_s:.1f} s simulated ({kind} perceiver): "
           f"{len(st.landmarks_reached)} landmarks reached ({', '.join(st.landmarks_reached)})"
-          + (f"; {st.reason}" if st.state != "done" and st.reason else ""))
+          + (f"; {st.reason}" if st.reason and (st.state != "done" or st.landmarks_skipped)
+             else ""))
     if res.registration is None:
         print(f"registration failed: {res.registration_error}", file=sys.stderr)
         return 3
@@ -431,7 +432,8 @@ def cmd_traverse(args: argparse.Namespace) -> int:
           f"simulator truth in {res.folder / 'ground_truth.json'}")
     for reason in q.reasons:
         print(f"warning: {reason}", file=sys.stderr)
-    return 0 if st.state == "done" and q.confidence == "high" else 3
+    complete = st.state == "done" and not st.landmarks_skipped
+    return 0 if complete and q.confidence == "high" else 3
 
 
 def _add_traverse_parser(sub) -> None:

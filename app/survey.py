@@ -191,7 +191,8 @@ class SurveyResult:
 
     @property
     def completed(self) -> bool:
-        return self.status.state == "done"
+        """Every landmark reached (the route ended with none given up)."""
+        return self.status.state == "done" and not self.status.landmarks_skipped
 
 
 class _NoVideo:
@@ -266,7 +267,8 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
         truth_doc = _ground_truth_doc(sim, plan)
         rec.write_result("ground_truth", truth_doc)
         summary = {"outcome": status.state, "completion_time_s": status.elapsed_s,
-                   "landmarks_reached": len(status.landmarks_reached)}
+                   "landmarks_reached": len(status.landmarks_reached),
+                   "landmarks_skipped": list(status.landmarks_skipped)}
         if reg is not None:
             summary["rms_mm"] = reg.rms_mm
         if status.state == "done":

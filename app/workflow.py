@@ -551,7 +551,8 @@ class Workflow:
         self._outcome = (state, st.reason, {
             "outcome": state, "completion_time_s": float(st.elapsed_s),
             "landmarks_reached": len(st.landmarks_reached),
-            "landmarks": list(st.landmarks_reached), "n_em_samples": len(traj)})
+            "landmarks": list(st.landmarks_reached),
+            "landmarks_skipped": list(st.landmarks_skipped), "n_em_samples": len(traj)})
         if self._recorder is not None:
             self._recorder.set_summary(**self._outcome[2])
         truth_doc = dev.ground_truth() if dev is not None else None
@@ -561,6 +562,8 @@ class Workflow:
             dev.close()
         reached = ", ".join(st.landmarks_reached) or "none"
         msg = f"{state} after {st.elapsed_s:.0f} s: {len(traj)} EM samples; reached {reached}"
+        if st.landmarks_skipped:
+            msg += f"; not reached: {', '.join(st.landmarks_skipped)}"
         if state == "aborted":
             self._set(Step.DRIVE, status=StepStatus.FAILED, message=msg,
                       error=st.reason or "aborted",

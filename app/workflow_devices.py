@@ -147,7 +147,7 @@ class ManualRecording:
         with self._lock:
             return ManualStatus(
                 state=self._state, mode="manual recording", target_name="-",
-                landmarks_reached=(), progress=0.0,
+                landmarks_reached=(), landmarks_skipped=(), progress=0.0,
                 elapsed_s=time.monotonic() - self._t0 if self._t0 else 0.0,
                 n_em_samples=len(self._samples), reason=self._reason,
                 last_frame=self._last_frame, last_prediction=None, target_id=None)

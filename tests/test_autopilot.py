@@ -18,7 +18,7 @@ from app.devices.base import (
     RobotState,
     TrackerSample,
 )
-from app.pipeline.traversal import plan_route
+from app.pipeline.traversal import ControllerConfig, plan_route
 from app.sessions import SessionRecorder, load_session
 from tests.pipeline.test_traversal import prediction, small_tree
 
@@ -298,3 +298,23 @@ def test_watchdog_recovers_a_short_stall_but_never_an_emergency_stop():
     ap.emergency_stop("operator")
     run_ticks(ap, clock, 5)
     assert ap.state == AutopilotState.STOPPED and rob.stopped.is_set()
+
+
+class IntoRmbOnly:
+    """Sees the carina with the RMB beyond it, and never the RMB's own far end."""
+
+    def predict(self, image, t_s, frame_index):
+        return prediction(t_s, {0: (0.0, 0.0, 30.0), 1: (-5.0, 0.0, 40.0)}, {0})
+
+
+def test_an_airway_given_up_ends_the_route_as_done_with_what_was_not_reached():
+    clock = Clock()
+    tree = small_tree()
+    cfg = AutopilotConfig(controller=ControllerConfig(max_airway_s=2.0))
+    ap = Autopilot(FakeCamera(clock), FakeTracker(clock), FakeRobot(clock), tree,
+                   plan_route(tree, ("RUL",)), IntoRmbOnly(), config=cfg, clock=clock)
+    ap.begin()
+    run_ticks(ap, clock, 60)  # 4 s: into the RMB at once, then 2 s there without its end
+    st = ap.status()
+    assert ap.state == AutopilotState.DONE and st.landmarks_skipped == ("RUL",)
+    assert st.reason == "route ended; not reached: RUL" and st.target_name == "RMB"

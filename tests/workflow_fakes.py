@@ -53,6 +53,7 @@ class FakeStatus:
     mode: str = "advance"
     target_name: str = "Trachea"
     landmarks_reached: tuple[str, ...] = ()
+    landmarks_skipped: tuple[str, ...] = ()
     progress: float = 0.0
     elapsed_s: float = 0.0
     reason: str | None = None

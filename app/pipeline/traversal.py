@@ -27,7 +27,12 @@ knows no device) and returns a command:
   insertion depth is ``backtrack_margin_mm`` shallower than where the scope entered the airway
   it is leaving (the robot's own insertion reading), and the next airway is in view;
 - *wall contact* stops and backs off ``backoff_mm``; a stuck robot backs off further; after
-  ``max_stuck`` stuck events the survey aborts.
+  ``max_stuck`` stuck events the survey aborts;
+- *give up* an airway that the scope cannot get on in: after ``max_contacts`` wall contacts
+  in it, or ``max_airway_s`` on one route step, the landmarks at and beyond it are left out
+  (an event names them) and the scope goes back as if it had reached it, to the next landmark
+  elsewhere; the survey ends when none is left. One hard airway so no longer costs the rest
+  of the survey (the registration needs the others more than it needs that one).
 
 Steering uses only camera predictions and the robot's state: the EM pose is recorded, never
 used to steer (the registration is not known yet). The controller is pure: no clock, no
@@ -57,6 +62,8 @@ __all__ = [
     "TraversalController",
     "plan_route",
 ]
+
+_MAX_TICK_S = 0.5  # the most one tick adds to a step's driving time
 
 DEFAULT_LANDMARKS = ("RMB", "RUL", "BronInt", "RML", "RLL", "LMB", "LUL", "LLL")
 
@@ -153,6 +160,7 @@ class ControllerConfig:
     waypoint_depth: int = 2
     waypoint_pass_mm: float = 3.0
     max_contacts: int = 12
+    max_airway_s: float = 30.0
     backoff_force_n: float = 0.12
     contact_velocity_fraction: float = 0.4
 
@@ -182,6 +190,9 @@ class _State:
     stuck_count: int = 0
     contact_count: int = 0
     reached: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    step_driven_s: float = 0.0  # driving time on the current route step (pauses excluded)
+    last_tick_s: float | None = None
 
 
 class TraversalController:
@@ -208,6 +219,11 @@ class TraversalController:
         return list(self._s.reached)
 
     @property
+    def landmarks_skipped(self) -> list[str]:
+        """Landmarks given up (see the module docstring), in route order."""
+        return list(self._s.skipped)
+
+    @property
     def progress(self) -> float:
         """Fraction of the route's steps done (0..1)."""
         return min(1.0, self._s.step / max(1, len(self.route.ids) - 1))
@@ -220,6 +236,36 @@ class TraversalController:
         s = self._s
         s.resume_mode, s.mode = s.mode, Mode.BACKOFF
         s.backoff_to_mm = robot.insertion_mm - mm
+
+    def _give_up(self, reason: str, events: list) -> ControllerOutput:
+        """Leave out the landmarks in the current airway's subtree and go back to its parent
+        (to the step where the route leaves the subtree); end the survey when the route never
+        leaves it. In the trachea there is nothing to go back to: the survey aborts."""
+        s, ids = self._s, self.route.ids
+        cur = self.current_id
+        if s.step == 0:
+            return self.abort(f"{reason} in {self._name(cur)}")
+        inside = {cur}
+        for k in range(s.step + 1, len(ids)):
+            if self.tree[ids[k]].parent_id in inside:
+                inside.add(ids[k])
+        leave = next((k for k in range(s.step + 1, len(ids)) if ids[k] not in inside), None)
+        later = ids[s.step:] if leave is None else ids[s.step:leave]
+        lost = [n for n in dict.fromkeys(self.route.landmark_name(b) for b in later
+                                         if b in self.route.landmark_ids)
+                if n not in s.reached]
+        s.skipped.extend(n for n in lost if n not in s.skipped)
+        events.append(("skip", f"giving up {self._name(cur)} ({reason}); not reached: "
+                               f"{', '.join(lost) or 'none'}"))
+        s.contact_count = 0
+        s.step_driven_s = 0.0
+        if leave is None:
+            s.mode = Mode.DONE
+            events.append(("done", "route ended; not reached: " + ", ".join(s.skipped)))
+            return self._out(0.0, (0.0, 0.0), events)
+        s.step = leave - 1  # the route's last step in the subtree: ``cur`` itself
+        s.mode = Mode.BACKTRACK
+        return self._out(-self.config.backtrack_velocity_mm_s, (0.0, 0.0), events)
 
     def _note_passed(self, pred: AirwayPrediction, airway: int, events: list) -> None:
         """Mark landmarks on the way whose bifurcation comes within ``reach_mm``."""
@@ -315,6 +361,9 @@ class TraversalController:
         if s.mode in (Mode.DONE, Mode.ABORTED):
             return self._out(0.0, None, robot=robot)
         events: list[tuple[str, str]] = []
+        if s.last_tick_s is not None:  # a pause or a takeover between ticks does not count
+            s.step_driven_s += min(max(0.0, pred.t_s - s.last_tick_s), _MAX_TICK_S)
+        s.last_tick_s = pred.t_s
         # --- safety first: contact and stuck ------------------------------------------------
         if robot.stuck and s.mode != Mode.BACKOFF:
             s.stuck_count += 1
@@ -326,8 +375,7 @@ class TraversalController:
                 and robot.contact_force_n >= cfg.backoff_force_n:
             s.contact_count += 1
             if s.contact_count > cfg.max_contacts:
-                return self.abort(f"wall contact {s.contact_count} times in "
-                                  f"{self._name(self.current_id)}")
+                return self._give_up(f"wall contact {s.contact_count} times", events)
             self._back_off(robot, cfg.backoff_mm)
             events.append(("contact", f"wall contact: backing off {cfg.backoff_mm:g} mm"))
         if s.mode == Mode.BACKOFF:
@@ -338,6 +386,8 @@ class TraversalController:
                     bend = self._steer(pred, self.current_id, robot)[1]
                 return self._out(-cfg.search_velocity_mm_s, bend, events, robot)
             s.mode = s.resume_mode if s.resume_mode != Mode.BACKOFF else Mode.ADVANCE
+        if s.mode in (Mode.ADVANCE, Mode.SEARCH) and s.step_driven_s > cfg.max_airway_s:
+            return self._give_up(f"{cfg.max_airway_s:g} s without getting through", events)
         cur = self.current_id
         nxt = self._next_id()
         # hysteresis: advancing in an airway, it stays in view down to lost_threshold
@@ -359,6 +409,7 @@ class TraversalController:
                 s.step += 1
             s.mode = Mode.ADVANCE
             s.contact_count = 0
+            s.step_driven_s = 0.0
             events.append(("back", f"back in {self._name(self.current_id)}"))
             cur, nxt = self.current_id, self._next_id()
             if nxt is not None and nxt == self.tree[cur].parent_id:
@@ -410,6 +461,7 @@ class TraversalController:
             s.step += 1
             s.contact_count = 0
             s.entry_mm[nxt] = robot.insertion_mm
+            s.step_driven_s = 0.0
             s.last_seen_s = pred.t_s
             events.append(("switch", f"into {self.route.names.get(nxt, nxt)}"))
             cur = nxt

@@ -220,6 +220,70 @@ def test_reaching_a_landmark_turns_round_and_backtracks_until_the_way_on_is_in_v
     assert "RUL" in c.landmarks_reached
 
 
+def test_an_airway_it_cannot_get_on_in_is_given_up_and_the_survey_goes_on():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree), ControllerConfig(max_contacts=2))
+    _drive_to_rul(c)
+    t = 0.1
+    for _ in range(2):  # contact, back off, contact again...
+        t += 0.1
+        out = c.step(prediction(t, {3: (0, 0, 20.0)}), reading(t, 100.0, contact=True,
+                                                               contact_force_n=0.3))
+        assert out.mode == Mode.BACKOFF
+        t += 0.1
+        c.step(prediction(t, {3: (0, 0, 20.0)}), reading(t, 97.0))
+    t += 0.1
+    out = c.step(prediction(t, {3: (0, 0, 20.0)}), reading(t, 100.0, contact=True,
+                                                           contact_force_n=0.3))
+    assert out.mode == Mode.BACKTRACK and out.insertion_velocity_mm_s < 0
+    assert out.events[-1][0] == "skip" and "not reached: RUL" in out.events[-1][1]
+    assert c.landmarks_skipped == ["RUL"] and "RUL" not in c.landmarks_reached
+    # back in RMB with its bifurcation and BronInt ahead: on to the next landmark
+    out = c.step(prediction(t + 0.1, {1: (0, 0, 15.0), 4: (5, 0, 30.0)}, {1}),
+                 reading(t + 0.1, 90.0))
+    assert out.mode == Mode.ADVANCE and c.current_id == 4
+
+
+def test_too_long_on_one_step_gives_up_its_subtree_and_pauses_do_not_count():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree, ("RLL", "LUL")),
+                            ControllerConfig(max_airway_s=5.0))
+    c.step(prediction(0.0, {0: (0, 0, 30.0), 1: (-5, 0, 40.0)}, {0}), reading(0.0, 70.0))
+    assert c.current_id == 1  # into RMB, on the way to BronInt and the RLL
+    t = 0.0
+    for _ in range(20):  # RMB's far end never comes into view: 4 s of driving...
+        t += 0.2
+        out = c.step(prediction(t, {1: (0, 0, 30.0)}), reading(t, 80.0))
+    t += 120.0  # ...a two-minute pause...
+    out = c.step(prediction(t, {1: (0, 0, 30.0)}), reading(t, 80.0))
+    assert out.mode == Mode.ADVANCE and not c.landmarks_skipped
+    events = []
+    for _ in range(5):  # ...and 1 s more: over 5 s
+        t += 0.2
+        out = c.step(prediction(t, {1: (0, 0, 30.0)}), reading(t, 80.0))
+        events += out.events
+    assert out.mode == Mode.BACKTRACK and c.landmarks_skipped == ["RLL"]
+    assert [k for k, _ in events] == ["skip"] and "5 s without getting through" in events[0][1]
+    # out of the RMB (5 mm above where it entered): the route goes on to the left
+    out = c.step(prediction(t + 0.1, {0: (0, 0, 20.0), 2: (5, 0, 30.0)}, {0}),
+                 reading(t + 0.1, 64.0))
+    assert out.mode == Mode.ADVANCE and c.current_id == 2
+
+
+def test_giving_up_the_last_landmark_ends_the_route_and_in_the_trachea_aborts():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree, ("RUL",)), ControllerConfig(max_contacts=0))
+    _drive_to_rul(c)
+    out = c.step(prediction(0.2, {3: (0, 0, 20.0)}), reading(0.2, 100.0, contact=True,
+                                                             contact_force_n=0.3))
+    assert out.mode == Mode.DONE and out.insertion_velocity_mm_s == 0.0
+    assert c.landmarks_skipped == ["RUL"] and "not reached: RUL" in out.events[-1][1]
+    c = TraversalController(tree, plan_route(tree), ControllerConfig(max_contacts=0))
+    out = c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 50.0, contact=True,
+                                                             contact_force_n=0.3))
+    assert out.mode == Mode.ABORTED and "Trachea" in out.events[-1][1]
+
+
 def test_the_last_landmark_ends_the_survey():
     tree = small_tree()
     c = TraversalController(tree, plan_route(tree, ("RUL",)))
