@@ -312,6 +312,7 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
         iterations=int(mid["iterations"][best] + fine["iterations"][0]
                        + final["iterations"][0]),
         n_samples=prep.n_samples, n_dropped=prep.n_dropped, matched_branch_ids=matched,
+        points_ct=b @ t[:3, :3].T + t[:3, 3], matched_directions=vc[final["match"][0]],
         config=quality_config)
     return RegistrationResult(t, quality, b, float(fine["alpha"][0]),
                               [(float(scores[i]), mid["ct_T_em"][i]) for i in rank])

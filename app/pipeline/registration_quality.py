@@ -9,6 +9,14 @@ say so. The report is computed from what the registration itself sees (no ground
   matched to each branch) and how many branches beyond the trachea are covered;
 - shape: the trajectory's spread about its main axis (second to first singular value); a survey
   that stays in one straight airway (the trachea) cannot fix the rotation about that airway;
+- lever arm: how firmly the matched geometry holds the weakest rotation. A point matched to a
+  tube only resists motion across the tube, so a small rotation by ``theta`` (about the axis
+  worst held, with the best compensating shift) moves the inliers across their airways by
+  ``lever_mm * theta`` RMS (the smallest eigenvalue of the point-to-line normal matrix, after
+  the translation is eliminated; cf. Gelfand et al., geometrically stable sampling for ICP).
+  A survey of one side only, or of airways that all run nearly parallel to the trachea, leaves
+  the roll about the body axis to millimetres of evidence: a bias of 1 mm in the trajectory
+  (breathing, a scope on the wall) then turns the result by degrees;
 - ambiguity: the score gap (mm) from the best pose to the best distinct pose (rotated by more
   than ``distinct_deg``) among the refined hypotheses;
 - convergence: whether the alternation stopped by its tolerance, and after how many iterations.
@@ -24,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["QualityConfig", "RegistrationQuality", "assess_quality"]
+__all__ = ["QualityConfig", "RegistrationQuality", "assess_quality", "rotation_lever"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +46,7 @@ class QualityConfig:
     min_branch_length_mm: float = 10.0
     min_branches_beyond_trachea: int = 3
     min_hypothesis_gap_mm: float = 0.5
+    min_rotation_lever_mm: float = 6.0
     max_dropped_fraction: float = 0.2
 
 
@@ -52,6 +61,8 @@ class RegistrationQuality:
     coverage_mm: dict[int, float]
     branches_beyond_trachea: int | None
     spread: float
+    rotation_lever_mm: float | None
+    weakest_rotation_axis: NDArray[np.float64] | None
     hypothesis_gap_mm: float
     converged: bool
     iterations: int
@@ -70,6 +81,10 @@ class RegistrationQuality:
             "coverage_mm": {str(k): round(v, 1) for k, v in sorted(self.coverage_mm.items())},
             "branches_beyond_trachea": self.branches_beyond_trachea,
             "spread": self.spread,
+            "rotation_lever_mm": self.rotation_lever_mm,
+            "weakest_rotation_axis": (None if self.weakest_rotation_axis is None
+                                      else [round(float(v), 4)
+                                            for v in self.weakest_rotation_axis]),
             "hypothesis_gap_mm": (None if not np.isfinite(self.hypothesis_gap_mm)
                                   else self.hypothesis_gap_mm),
             "converged": self.converged,
@@ -82,21 +97,53 @@ class RegistrationQuality:
         }
 
 
+def _axis_words(axis: NDArray) -> str:
+    """An axis in CT (LPS) words: its dominant direction, e.g. "the body (S-I) axis"."""
+    k = int(np.argmax(np.abs(axis)))
+    return ("the left-right axis", "the front-back axis", "the body (head-foot) axis")[k]
+
+
 def _spread(points: NDArray) -> float:
     s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
     return float(s[1] / s[0]) if s[0] > 0 else 0.0
+
+
+def rotation_lever(points: NDArray, directions: NDArray) -> tuple[float, NDArray[np.float64]]:
+    """The weakest rotation's lever arm (mm per radian, RMS) and its axis (unit, the points'
+    frame), for ``points`` (M, 3) each matched to a line through it along ``directions``
+    (M, 3, unit): see the module docstring. 0 for fewer than 3 points."""
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(directions, dtype=np.float64)
+    if len(p) < 3:
+        return 0.0, np.array([0.0, 0.0, 1.0])
+    p = p - p.mean(axis=0)
+    t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    perp = np.eye(3)[None] - t[:, :, None] * t[:, None, :]  # (M, 3, 3): across the tube
+    cross = np.zeros((len(p), 3, 3))  # [p]x, so that w x p = -[p]x w
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    jr = -perp @ cross  # displacement across the tube per unit rotation
+    h_rr = np.einsum("mki,mkj->ij", jr, jr)
+    h_rt = np.einsum("mki,mkj->ij", jr, perp)
+    h_tt = perp.sum(axis=0)
+    schur = h_rr - h_rt @ np.linalg.pinv(h_tt) @ h_rt.T
+    w, v = np.linalg.eigh((schur + schur.T) / 2)
+    return float(np.sqrt(max(w[0], 0.0) / len(p))), v[:, 0]
 
 
 def assess_quality(points_em: NDArray, residuals_mm: NDArray, *, hypothesis_gap_mm: float,
                    converged: bool, iterations: int, n_samples: int = 0, n_dropped: int = 0,
                    matched_branch_ids: NDArray | None = None,
                    trachea_branch_id: int = 0,
+                   points_ct: NDArray | None = None, matched_directions: NDArray | None = None,
                    config: QualityConfig | None = None) -> RegistrationQuality:
     """Build the report for a registration of the thinned trajectory ``points_em`` (M, 3).
 
     ``residuals_mm`` (M,) are the distances to the matched centerline points;
     ``matched_branch_ids`` (M,), when the centerline carries branch ids, name the branch each
-    point was matched to. ``n_dropped`` counts the raw samples (of ``n_samples``) removed as
+    point was matched to. ``points_ct`` (M, 3), the points registered, with
+    ``matched_directions`` (M, 3), the centerline tangents they were matched to, give the
+    rotation lever arm. ``n_dropped`` counts the raw samples (of ``n_samples``) removed as
     invalid (NaN, inf, flagged by the tracker).
     """
     cfg = config or QualityConfig()
@@ -138,6 +185,15 @@ def assess_quality(points_em: NDArray, residuals_mm: NDArray, *, hypothesis_gap_
         reasons.append(f"too few airways visited: {beyond} beyond the trachea with at least "
                        f"{cfg.min_branch_length_mm:g} mm of trajectory (need "
                        f"{cfg.min_branches_beyond_trachea})")
+    lever, axis = None, None
+    if points_ct is not None and matched_directions is not None:
+        lever, axis = rotation_lever(np.asarray(points_ct)[inl],
+                                     np.asarray(matched_directions)[inl])
+        if lever < cfg.min_rotation_lever_mm:
+            reasons.append(f"the rotation about {_axis_words(axis)} is held by only "
+                           f"{lever:.1f} mm of lever arm (need {cfg.min_rotation_lever_mm:g} "
+                           "mm): too little of the trajectory runs across it; drive into the "
+                           "main and lobar bronchi on both sides")
     if hypothesis_gap_mm < cfg.min_hypothesis_gap_mm:
         reasons.append(f"ambiguous: a different rotation fits almost as well (score gap "
                        f"{hypothesis_gap_mm:.2f} mm, need {cfg.min_hypothesis_gap_mm:g} mm)")
@@ -150,6 +206,7 @@ def assess_quality(points_em: NDArray, residuals_mm: NDArray, *, hypothesis_gap_
         rms_mm=rms, inlier_fraction=inlier_fraction, residuals_mm=res,
         matched_branch_ids=None if matched_branch_ids is None else np.asarray(matched_branch_ids),
         coverage_mm=coverage, branches_beyond_trachea=beyond, spread=spread,
+        rotation_lever_mm=lever, weakest_rotation_axis=axis,
         hypothesis_gap_mm=float(hypothesis_gap_mm), converged=bool(converged),
         iterations=int(iterations), n_points=len(points_em), n_samples=int(n_samples),
         n_dropped=int(n_dropped),

@@ -16,6 +16,7 @@ from app.pipeline.registration import (
     principal_directions,
     thin_trajectory,
 )
+from app.pipeline.registration_quality import rotation_lever
 from app.pipeline.transforms import invert_transform
 
 
@@ -164,7 +165,7 @@ def test_signed_directions_and_a_full_report_on_a_good_survey(tree):
     visited = {tree.by_name(n).id for n in ("RMB", "BronInt", "RLL", "RUL", "LMB", "LLL", "LUL")}
     covered = {b for b, mm in q.coverage_mm.items() if mm >= 10}
     assert visited <= covered and q.branches_beyond_trachea >= 7
-    assert q.spread > 0.2 and q.converged
+    assert q.spread > 0.2 and q.converged and q.rotation_lever_mm > 10.0
 
 
 def test_a_survey_of_the_trachea_alone_is_flagged_low_confidence(tree):
@@ -180,6 +181,31 @@ def test_a_survey_of_the_trachea_alone_is_flagged_low_confidence(tree):
     assert "straight line" in text and "rotation" in text
     # points at the carina may match the first millimetres of a main bronchus
     assert re.search(r"too few airways visited: [01] beyond the trachea", text)
+
+
+def test_the_rotation_lever_of_two_parallel_airways_is_their_half_distance():
+    z = np.linspace(0.0, 50.0, 51)
+    pts = np.concatenate([np.c_[np.full(51, 5.0), np.zeros(51), z],
+                          np.c_[np.full(51, -5.0), np.zeros(51), z]])
+    lever, axis = rotation_lever(pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1)))
+    assert lever == pytest.approx(5.0) and abs(axis[2]) == pytest.approx(1.0)
+    lever, _ = rotation_lever(pts[:51], np.tile([0.0, 0.0, 1.0], (51, 1)))  # one line alone
+    assert lever == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_survey_of_one_lung_is_flagged_for_the_roll_it_leaves_loose(tree):
+    rng = np.random.default_rng(5)
+    em_T_ct = _random_pose(rng)
+    go = [np.concatenate([tree.by_name(n).points for n in names])
+          for names in (["RMB", "BronInt", "RLL"], ["RMB", "RUL"], ["BronInt", "RML"])]
+    survey = np.concatenate([tree.by_name("Trachea").points[20:],
+                             *(np.concatenate([g, g[::-1]]) for g in go)])
+    c, vc, ids = _centerline(tree)
+    res = da_icp(_place(survey, em_T_ct, rng), c, vc, centerline_branch_ids=ids,
+                 trachea_ct=tree.by_name("Trachea").points)
+    q = res.quality
+    assert q.confidence == "low" and q.branches_beyond_trachea >= 3 and q.rotation_lever_mm < 6
+    assert any("lever arm" in r and "head-foot" in r for r in q.reasons)
 
 
 def test_another_patients_trajectory_is_flagged(tree):
