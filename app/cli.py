@@ -432,8 +432,7 @@ def cmd_traverse(args: argparse.Namespace) -> int:
           f"simulator truth in {res.folder / 'ground_truth.json'}")
     for reason in q.reasons:
         print(f"warning: {reason}", file=sys.stderr)
-    complete = st.state == "done" and not st.landmarks_skipped
-    return 0 if complete and q.confidence == "high" else 3
+    return 0 if res.completed and q.confidence == "high" else 3
 
 
 def _add_traverse_parser(sub) -> None:

@@ -66,8 +66,7 @@ def run_case(plan, anatomy, driver: str, seed: int, out: Path, models: dict,
     path = np.array(truth["tip_path"]["position_ct"])
     pe = path_traversal_error(path, reference)
     row = {"driver": driver, "seed": seed, "state": res.status.state,
-           "reason": res.status.reason, "all_landmarks": res.status.state == "done"
-           and not res.status.landmarks_skipped,
+           "reason": res.status.reason, "all_landmarks": res.completed,
            "landmarks_reached": len(res.status.landmarks_reached),
            "path_error_mean_mm": pe.mean_mm, "path_error_sd_mm": pe.sd_mm,
            "path_error_max_mm": pe.max_mm, "completion_time_s": res.status.elapsed_s,

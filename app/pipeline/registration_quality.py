@@ -98,7 +98,7 @@ class RegistrationQuality:
 
 
 def _axis_words(axis: NDArray) -> str:
-    """An axis in CT (LPS) words: its dominant direction, e.g. "the body (S-I) axis"."""
+    """An axis in CT (LPS) words, by its dominant component: "the body (head-foot) axis"..."""
     k = int(np.argmax(np.abs(axis)))
     return ("the left-right axis", "the front-back axis", "the body (head-foot) axis")[k]
 
@@ -119,10 +119,9 @@ def rotation_lever(points: NDArray, directions: NDArray) -> tuple[float, NDArray
     p = p - p.mean(axis=0)
     t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
     perp = np.eye(3)[None] - t[:, :, None] * t[:, None, :]  # (M, 3, 3): across the tube
-    cross = np.zeros((len(p), 3, 3))  # [p]x, so that w x p = -[p]x w
-    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
-    cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
-    jr = -perp @ cross  # displacement across the tube per unit rotation
+    # column j: e_j x p, the motion of p under a unit rotation about axis j
+    moves = np.cross(np.eye(3)[None], p[:, None, :]).transpose(0, 2, 1)
+    jr = perp @ moves  # that motion across the tube
     h_rr = np.einsum("mki,mkj->ij", jr, jr)
     h_rt = np.einsum("mki,mkj->ij", jr, perp)
     h_tt = perp.sum(axis=0)
