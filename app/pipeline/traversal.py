@@ -322,9 +322,15 @@ class TraversalController:
         After a switch (up to ``d`` before the bifurcation) the straight line to the new
         airway's reference point cuts the corner; the airway's ancestors (their distal
         bifurcation, when still seen more than ``waypoint_pass_mm`` ahead) come first, so the
-        tip follows the centerline polyline through the bifurcations.
+        tip follows the centerline polyline through the bifurcations. A bifurcation predicted
+        no nearer than the airway's own reference point is not aimed at: the way into an
+        airway passes its parent's end before any of its own lumen, so such a waypoint is a
+        mis-estimate (a network tends to place a bronchus's end too far ahead when a side
+        branch leaves steeply near the tip, and aiming there drives the tip into the spur).
         """
         cfg = self.config
+        target = pred.reference_cam_mm[airway]
+        target_mm = float(np.linalg.norm(target))
         chain: list[int] = []
         parent = self.tree[airway].parent_id
         while parent is not None and parent >= 0 and len(chain) < cfg.waypoint_depth:
@@ -334,9 +340,9 @@ class TraversalController:
             if pred.visible(bid, cfg.visible_threshold) and \
                     pred.sub_visible(bid, cfg.visible_threshold):
                 p = pred.reference_cam_mm[bid]
-                if p[2] > 0 and float(np.linalg.norm(p)) > cfg.waypoint_pass_mm:
+                if p[2] > 0 and cfg.waypoint_pass_mm < float(np.linalg.norm(p)) < target_mm:
                     return p
-        return pred.reference_cam_mm[airway]
+        return target
 
     def _steer(self, pred: AirwayPrediction, airway: int, robot: RobotReading
                ) -> tuple[float, tuple[float, float]]:

@@ -113,6 +113,22 @@ def test_advances_toward_the_reference_point_and_switches_near_the_bifurcation()
     assert out.yaw_rad == pytest.approx(0.0)
 
 
+def test_a_bifurcation_predicted_beyond_the_airway_itself_is_not_steered_at():
+    """The way into an airway passes its parent's end first; a parent's end predicted no
+    nearer than the airway's own point (a main bronchus's end put far ahead while a side
+    branch leaves steeply at the tip) would drive the tip into the spur."""
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree))
+    c.step(prediction(0.0, {0: (0, 0, 30.0), 1: (-8, 0, 45.0)}, {0}), reading(0.0, 70.0))
+    assert c.current_id == 1
+    # consistent: the trachea's end 10 mm ahead, RMB's point 25 mm off to the left
+    out = c.step(prediction(0.1, {0: (0, 0, 10.0), 1: (-10, 0, 25.0)}, {0}), reading(0.1, 71.0))
+    assert out.yaw_rad == pytest.approx(0.0)
+    # inconsistent: the trachea's end 20 mm ahead, RMB's point only 12 mm away
+    out = c.step(prediction(0.2, {0: (0, 0, 20.0), 1: (-6, 0, 10.0)}, {0}), reading(0.2, 72.0))
+    assert out.yaw_rad == pytest.approx(ControllerConfig().steering_gain * math.atan2(-6, 10))
+
+
 def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search():
     tree = small_tree()
     cfg = ControllerConfig(lost_after_s=0.3, max_search_mm=20.0)
