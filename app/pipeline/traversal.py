@@ -17,8 +17,9 @@ knows no device) and returns a command:
 - *switch* to the next airway on the route when the current airway's distal bifurcation is
   visible and nearer than ``switch_mm`` (the paper's d, 40 mm) and the next airway is visible;
 - *search*: when the current airway's reference point is lost, retract until it is seen again
-  (the survey ends when it is not seen again within ``max_search_mm`` of retraction or
-  ``max_search_s``, e.g. with the scope already fully retracted).
+  (when it is not seen again within ``max_search_mm`` of retraction or ``max_search_s``,
+  e.g. with the scope already fully retracted, the airway is given up, see below; in the
+  trachea the survey ends).
   Seen and lost have two thresholds (hysteresis): an airway comes into view at
   ``visible_threshold`` and, while the scope advances in it, stays in view until its
   probability falls below ``lost_threshold`` for ``lost_after_s``, so a probability that
@@ -29,7 +30,8 @@ knows no device) and returns a command:
 - *wall contact* stops and backs off ``backoff_mm``; a stuck robot backs off further; after
   ``max_stuck`` stuck events the survey aborts;
 - *give up* an airway that the scope cannot get on in: after ``max_contacts`` wall contacts
-  in it, or ``max_airway_s`` on one route step, the landmarks at and beyond it are left out
+  in it, ``max_airway_s`` on one route step, or a search that does not find it again, the
+  landmarks at and beyond it are left out
   (an event names them) and the scope goes back as if it had reached it, to the next landmark
   elsewhere; the survey ends when none is left. One hard airway so no longer costs the rest
   of the survey (the registration needs the others more than it needs that one).
@@ -430,11 +432,9 @@ class TraversalController:
                 s.mode = Mode.ADVANCE
                 events.append(("found", f"{self.route.names.get(cur, cur)} in view again"))
             elif s.search_from_mm - robot.insertion_mm > cfg.max_search_mm:
-                return self.abort(f"lost {self.route.names.get(cur, cur)} for "
-                                  f"{cfg.max_search_mm:g} mm of retraction")
+                return self._give_up(f"lost for {cfg.max_search_mm:g} mm of retraction", events)
             elif pred.t_s - s.search_since_s > cfg.max_search_s:  # e.g. fully retracted
-                return self.abort(f"lost {self.route.names.get(cur, cur)} for "
-                                  f"{cfg.max_search_s:g} s of searching")
+                return self._give_up(f"lost for {cfg.max_search_s:g} s of searching", events)
             else:
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
         if not seen:

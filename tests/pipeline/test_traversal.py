@@ -260,6 +260,24 @@ def test_an_airway_it_cannot_get_on_in_is_given_up_and_the_survey_goes_on():
     assert out.mode == Mode.ADVANCE and c.current_id == 4
 
 
+def test_an_airway_lost_for_good_is_given_up_beyond_the_trachea():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree), ControllerConfig(max_search_mm=20.0))
+    _drive_to_rul(c)
+    c.step(prediction(0.2, {}), reading(0.2, 100.0))
+    out = c.step(prediction(0.6, {}), reading(0.6, 100.0))
+    assert out.mode == Mode.SEARCH
+    out = c.step(prediction(0.7, {}), reading(0.7, 85.0))  # 15 mm back, still searching
+    assert out.mode == Mode.SEARCH
+    out = c.step(prediction(0.8, {}), reading(0.8, 79.0))  # 21 mm: give the RUL up
+    assert out.mode == Mode.BACKTRACK and out.insertion_velocity_mm_s < 0
+    assert out.events[-1][0] == "skip" and "lost for 20 mm of retraction" in out.events[-1][1]
+    assert c.landmarks_skipped == ["RUL"]
+    # the scope is already above where it entered the RUL: on to BronInt through the RMB
+    out = c.step(prediction(0.9, {1: (0, 0, 15.0), 4: (5, 0, 30.0)}, {1}), reading(0.9, 78.0))
+    assert out.mode == Mode.ADVANCE and c.current_id == 4
+
+
 def test_too_long_on_one_step_gives_up_its_subtree_and_pauses_do_not_count():
     tree = small_tree()
     c = TraversalController(tree, plan_route(tree, ("RLL", "LUL")),
