@@ -242,7 +242,9 @@ class TraversalController:
     def _give_up(self, reason: str, events: list) -> ControllerOutput:
         """Leave out the landmarks in the current airway's subtree and go back to its parent
         (to the step where the route leaves the subtree); end the survey when the route never
-        leaves it. In the trachea there is nothing to go back to: the survey aborts."""
+        leaves it. At the route's first step (the trachea, nothing reached yet) there is
+        nothing to go back to: the survey aborts. Back in the trachea later on, the rest of
+        the route lies in its subtree, so the route ends as done with the rest not reached."""
         s, ids = self._s, self.route.ids
         cur = self.current_id
         if s.step == 0:
