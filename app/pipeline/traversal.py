@@ -36,6 +36,10 @@ knows no device) and returns a command:
   elsewhere; the survey ends when none is left. One hard airway so no longer costs the rest
   of the survey (the registration needs the others more than it needs that one).
 
+The time limits (``lost_after_s``, ``max_search_s``, ``max_airway_s``) count driving time:
+ticks' gaps, each counted up to half a second, so a pause or a manual takeover between ticks
+does not run them down.
+
 Steering uses only camera predictions and the robot's state: the EM pose is recorded, never
 used to steer (the registration is not known yet). The controller is pure: no clock, no
 threads; the caller owns timing, the watchdog and the emergency stop
@@ -65,7 +69,7 @@ __all__ = [
     "plan_route",
 ]
 
-_MAX_TICK_S = 0.5  # the most one tick adds to a step's driving time
+_MAX_TICK_S = 0.5  # the most one tick adds to the driving-time clocks (a pause adds no more)
 
 DEFAULT_LANDMARKS = ("RMB", "RUL", "BronInt", "RML", "RLL", "LMB", "LUL", "LLL")
 
@@ -194,6 +198,7 @@ class _State:
     reached: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     step_driven_s: float = 0.0  # driving time on the current route step (pauses excluded)
+    driven_s: float = 0.0  # driving time since the start (pauses excluded): the timers' clock
     last_tick_s: float | None = None
 
 
@@ -259,7 +264,11 @@ class TraversalController:
                                          if b in self.route.landmark_ids)
                 if n not in s.reached]
         s.skipped.extend(n for n in lost if n not in s.skipped)
-        events.append(("skip", f"giving up {self._name(cur)} ({reason}); not reached: "
+        what = self._name(cur)
+        nxt = self._next_id()
+        if cur in ids[:s.step] and nxt is not None and self.tree[nxt].parent_id == cur:
+            what += f" on the way into {self._name(nxt)}"  # back in a parent, going on down
+        events.append(("skip", f"giving up {what} ({reason}); not reached: "
                                f"{', '.join(lost) or 'none'}"))
         s.contact_count = 0
         s.step_driven_s = 0.0
@@ -372,8 +381,11 @@ class TraversalController:
             return self._out(0.0, None, robot=robot)
         events: list[tuple[str, str]] = []
         if s.last_tick_s is not None:  # a pause or a takeover between ticks does not count
-            s.step_driven_s += min(max(0.0, pred.t_s - s.last_tick_s), _MAX_TICK_S)
+            tick = min(max(0.0, pred.t_s - s.last_tick_s), _MAX_TICK_S)
+            s.step_driven_s += tick
+            s.driven_s += tick
         s.last_tick_s = pred.t_s
+        now = s.driven_s
         # --- safety first: contact and stuck ------------------------------------------------
         if robot.stuck and s.mode != Mode.BACKOFF:
             s.stuck_count += 1
@@ -404,7 +416,7 @@ class TraversalController:
         seen = pred.visible(cur, cfg.visible_threshold if s.mode != Mode.ADVANCE
                             else min(cfg.visible_threshold, cfg.lost_threshold))
         if seen:
-            s.last_seen_s = pred.t_s
+            s.last_seen_s = now
         # --- going back towards a parent ----------------------------------------------------
         if s.mode == Mode.BACKTRACK:
             fwd_k = self._next_descent()
@@ -427,7 +439,7 @@ class TraversalController:
                 return self._out(-cfg.backtrack_velocity_mm_s, (0.0, 0.0), events)
             seen = pred.visible(cur, cfg.visible_threshold)
             if seen:
-                s.last_seen_s = pred.t_s
+                s.last_seen_s = now
         # --- lost: retract until the airway is seen again -----------------------------------
         if s.mode == Mode.SEARCH:
             if seen:
@@ -435,15 +447,15 @@ class TraversalController:
                 events.append(("found", f"{self.route.names.get(cur, cur)} in view again"))
             elif s.search_from_mm - robot.insertion_mm > cfg.max_search_mm:
                 return self._give_up(f"lost for {cfg.max_search_mm:g} mm of retraction", events)
-            elif pred.t_s - s.search_since_s > cfg.max_search_s:  # e.g. fully retracted
+            elif now - s.search_since_s > cfg.max_search_s:  # e.g. fully retracted
                 return self._give_up(f"lost for {cfg.max_search_s:g} s of searching", events)
             else:
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
         if not seen:
-            if pred.t_s - s.last_seen_s >= cfg.lost_after_s:
+            if now - s.last_seen_s >= cfg.lost_after_s:
                 s.mode = Mode.SEARCH
                 s.search_from_mm = robot.insertion_mm
-                s.search_since_s = pred.t_s
+                s.search_since_s = now
                 events.append(("lost", f"{self.route.names.get(cur, cur)} out of view: "
                                        "retracting"))
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
@@ -470,7 +482,7 @@ class TraversalController:
             s.contact_count = 0
             s.entry_mm[nxt] = robot.insertion_mm
             s.step_driven_s = 0.0
-            s.last_seen_s = pred.t_s
+            s.last_seen_s = now
             events.append(("switch", f"into {self.route.names.get(nxt, nxt)}"))
             cur = nxt
         v, bend = self._steer(pred, cur, robot)

@@ -129,7 +129,7 @@ def test_a_bifurcation_predicted_beyond_the_airway_itself_is_not_steered_at():
     assert out.yaw_rad == pytest.approx(ControllerConfig().steering_gain * math.atan2(-6, 10))
 
 
-def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search():
+def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search_not_counting_pauses():
     tree = small_tree()
     cfg = ControllerConfig(lost_after_s=0.3, max_search_mm=20.0)
     c = TraversalController(tree, plan_route(tree), cfg)
@@ -144,12 +144,21 @@ def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search():
     c.step(prediction(1.0, {}), reading(1.0, 9.0))
     out = c.step(prediction(1.1, {}), reading(1.1, -12.0))  # 21 mm retracted, still lost
     assert out.mode == Mode.ABORTED and "lost" in out.events[-1][1]
-    # at the start, nothing to retract: the search ends after max_search_s instead
+    # at the start, nothing to retract: the search ends after max_search_s of driving instead
     c = TraversalController(tree, plan_route(tree), replace(cfg, max_search_s=5.0))
     c.step(prediction(0.0, {}), reading(0.0, 0.0))
     assert c.step(prediction(0.4, {}), reading(0.4, 0.0)).mode == Mode.SEARCH
-    assert c.step(prediction(5.3, {}), reading(5.3, 0.0)).mode == Mode.SEARCH
-    out = c.step(prediction(5.5, {}), reading(5.5, 0.0))
+    t = 0.4
+    for _ in range(20):  # 4 s of searching...
+        t += 0.2
+        assert c.step(prediction(t, {}), reading(t, 0.0)).mode == Mode.SEARCH
+    t += 60.0  # ...a one-minute pause counts as one tick at most (0.5 s)...
+    assert c.step(prediction(t, {}), reading(t, 0.0)).mode == Mode.SEARCH
+    for _ in range(2):  # ...0.4 s more: 4.9 s, still under 5 s
+        t += 0.2
+        assert c.step(prediction(t, {}), reading(t, 0.0)).mode == Mode.SEARCH
+    t += 0.2
+    out = c.step(prediction(t, {}), reading(t, 0.0))
     assert out.mode == Mode.ABORTED and "5 s of searching" in out.events[-1][1]
 
 
@@ -316,6 +325,23 @@ def test_giving_up_the_last_landmark_ends_the_route_and_in_the_trachea_aborts():
     out = c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 50.0, contact=True,
                                                              contact_force_n=0.3))
     assert out.mode == Mode.ABORTED and "Trachea" in out.events[-1][1]
+
+
+def test_giving_up_back_in_the_trachea_ends_the_route_and_names_the_airway_it_went_for():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree, ("RUL", "LUL")),
+                            ControllerConfig(max_contacts=0))
+    _drive_to_rul(c)
+    out = c.step(prediction(0.2, {3: (0, 0, 10.0)}, {3}), reading(0.2, 115.0))
+    assert ("landmark", "reached RUL") in out.events
+    # out in the trachea with the carina and the LMB ahead: back in the trachea, going left
+    out = c.step(prediction(0.3, {0: (0, 0, 50.0), 2: (5, 0, 65.0)}, {0}), reading(0.3, 50.0))
+    assert out.mode == Mode.ADVANCE and c.current_id == 0
+    out = c.step(prediction(0.4, {0: (0, 0, 50.0)}), reading(0.4, 52.0, contact=True,
+                                                             contact_force_n=0.3))
+    assert out.mode == Mode.DONE and c.landmarks_skipped == ["Carina", "LUL"]  # never near
+    skip = next(text for kind, text in out.events if kind == "skip")
+    assert skip.startswith("giving up Trachea on the way into LMB (wall contact 1 times)")
 
 
 def test_the_last_landmark_ends_the_survey():
