@@ -397,7 +397,8 @@ class TraversalController:
                 and robot.contact_force_n >= cfg.backoff_force_n:
             s.contact_count += 1
             if s.contact_count > cfg.max_contacts:
-                return self._give_up(f"wall contact {s.contact_count} times", events)
+                n = s.contact_count
+                return self._give_up(f"{n} wall contact{'s' * (n != 1)}", events)
             self._back_off(robot, cfg.backoff_mm)
             events.append(("contact", f"wall contact: backing off {cfg.backoff_mm:g} mm"))
         if s.mode == Mode.BACKOFF:

@@ -341,7 +341,7 @@ def test_giving_up_back_in_the_trachea_ends_the_route_and_names_the_airway_it_we
                                                              contact_force_n=0.3))
     assert out.mode == Mode.DONE and c.landmarks_skipped == ["Carina", "LUL"]  # never near
     skip = next(text for kind, text in out.events if kind == "skip")
-    assert skip.startswith("giving up Trachea on the way into LMB (wall contact 1 times)")
+    assert skip.startswith("giving up Trachea on the way into LMB (1 wall contact)")
 
 
 def test_the_last_landmark_ends_the_survey():
