@@ -473,7 +473,8 @@ class TraversalController:
                     events.append(("landmark", f"reached {name}"))
                 if nxt is None:
                     s.mode = Mode.DONE
-                    events.append(("done", "every landmark reached"))
+                    events.append(("done", "route ended; not reached: " + ", ".join(s.skipped)
+                                   if s.skipped else "every landmark reached"))
                     return self._out(0.0, None, events, robot)
                 s.mode = Mode.BACKTRACK
                 return self._out(-cfg.backtrack_velocity_mm_s, (0.0, 0.0), events)

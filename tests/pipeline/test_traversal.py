@@ -344,6 +344,24 @@ def test_giving_up_back_in_the_trachea_ends_the_route_and_names_the_airway_it_we
     assert skip.startswith("giving up Trachea on the way into LMB (1 wall contact)")
 
 
+def test_the_route_ending_after_a_give_up_says_what_was_not_reached():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree, ("RUL", "LUL")),
+                            ControllerConfig(max_contacts=0))
+    _drive_to_rul(c)
+    out = c.step(prediction(0.2, {3: (0, 0, 20.0)}), reading(0.2, 100.0, contact=True,
+                                                             contact_force_n=0.3))
+    assert out.mode == Mode.BACKTRACK and c.landmarks_skipped == ["RUL"]
+    # out in the trachea, the carina and the LMB ahead; on into the LMB, then the LUL
+    c.step(prediction(0.3, {0: (0, 0, 50.0), 2: (5, 0, 65.0)}, {0}), reading(0.3, 50.0))
+    c.step(prediction(0.4, {0: (0, 0, 8.0), 2: (5, 0, 25.0)}, {0}), reading(0.4, 92.0))
+    c.step(prediction(0.5, {2: (0, 0, 8.0), 5: (5, 0, 20.0)}, {2}), reading(0.5, 118.0))
+    assert c.current_id == 5
+    out = c.step(prediction(0.6, {5: (0, 0, 5.0)}), reading(0.6, 133.0))
+    assert out.mode == Mode.DONE and "LUL" in c.landmarks_reached
+    assert out.events[-1] == ("done", "route ended; not reached: RUL")
+
+
 def test_the_last_landmark_ends_the_survey():
     tree = small_tree()
     c = TraversalController(tree, plan_route(tree, ("RUL",)))
