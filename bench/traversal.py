@@ -13,7 +13,10 @@ Per case it reports whether every landmark was reached, the path traversal error
 to the nearest true centerline point, over time at 20 Hz: mean, SD, max), the task
 completion time (simulated seconds), the target error after DA-ICP (mean over six targets:
 the main carina and the lobar bifurcations), whether the tip ever left the lumen, and the
-registration's confidence. Then per driver the means, and paired comparisons (t-test and
+registration's confidence, and, as a check on the controller's own account of the landmarks
+it reached, how near the true tip came to each one's bifurcation (``far_mm``: the farthest
+of those; the controller counts a landmark when it sees the bifurcation within 14 mm, so
+about 15 mm is the most expected). Then per driver the means, and paired comparisons (t-test and
 Wilcoxon) of each driver against ``amapt`` over the cases. Writes
 ``bench/out/traversal.json``. Without ``--plan`` it plans the default phantom first.
 """
@@ -32,6 +35,7 @@ import numpy as np
 from app.pipeline.metrics import compare_paired, path_traversal_error, target_errors_mm
 from app.pipeline.plan import load_plan
 from app.pipeline.render import CameraModel
+from app.pipeline.traversal import plan_route
 from app.survey import SurveyConfig, run_survey, simulated_patient
 
 DRIVERS = ("amapt", "amapt-nokl", "oracle")
@@ -74,6 +78,13 @@ def run_case(plan, anatomy, driver: str, seed: int, out: Path, models: dict,
            "path_error_max_mm": pe.max_mm, "completion_time_s": res.status.elapsed_s,
            "max_wall_sdf_mm": float(anatomy[0].sdf(path).max()), "wall_s": wall,
            "target_error_mm": None, "confidence": None}
+    # check the controller's own account against the truth: how near the true tip came to
+    # each reported landmark's bifurcation (the planned airway's distal end)
+    route = plan_route(plan.tree)
+    ends = {route.landmark_name(b): plan.tree[b].points[-1] for b in route.landmark_ids}
+    row["landmark_approach_mm"] = {
+        n: float(np.linalg.norm(path - ends[n], axis=1).min()) for n in row["landmarks"]
+        if n in ends}
     if res.registration is not None:
         targets = np.array(list(truth["targets_ct"].values()))
         te = target_errors_mm(res.registration.ct_T_em, np.array(truth["ct_T_em"]), targets)
@@ -128,7 +139,8 @@ def main() -> None:
         models = {"amapt": args.model, "amapt-nokl": args.model_nokl}
         rows = []
         head = (f"{'driver':11s} {'seed':>4s} {'state':8s} {'lm':>2s} {'path_mm':>7s} "
-                f"{'sd':>5s} {'max':>5s} {'time_s':>6s} {'TE_mm':>6s} {'conf':5s} {'wall_s':>6s}")
+                f"{'sd':>5s} {'max':>5s} {'time_s':>6s} {'TE_mm':>6s} {'conf':5s} {'wall_s':>6s} "
+                f"{'far_mm':>6s}")
         print(head)
         for seed in range(args.cases):
             for d in drivers:
@@ -138,7 +150,8 @@ def main() -> None:
                 print(f"{d:11s} {seed:4d} {r['state']:8s} {r['landmarks_reached']:2d} "
                       f"{r['path_error_mean_mm']:7.2f} {r['path_error_sd_mm']:5.2f} "
                       f"{r['path_error_max_mm']:5.2f} {r['completion_time_s']:6.1f} {te:>6s} "
-                      f"{r['confidence'] or '-':5s} {r['wall_s']:6.0f}", flush=True)
+                      f"{r['confidence'] or '-':5s} {r['wall_s']:6.0f} "
+                      f"{max(r['landmark_approach_mm'].values(), default=0.0):6.1f}", flush=True)
     summary = summarise(rows, drivers)
     print("\nper driver (means over cases):")
     for d, s in summary["per_driver"].items():

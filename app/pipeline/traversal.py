@@ -151,6 +151,7 @@ class ControllerConfig:
     steering_gain: float = 0.8
     switch_mm: float = 40.0
     reach_mm: float = 14.0
+    blocked_view_mm: float = 7.0  # blocked on a landmark's step: the least of it seen ahead
     visible_threshold: float = 0.5
     lost_threshold: float = 0.3
     lost_after_s: float = 0.3
@@ -280,6 +281,40 @@ class TraversalController:
         s.mode = Mode.BACKTRACK
         return self._out(-self.config.backtrack_velocity_mm_s, (0.0, 0.0), events)
 
+    def _blocked_at_landmark(self, pred: AirwayPrediction, events: list) -> bool:
+        """A hard contact on a landmark's step with the landmark airway in view and its
+        reference point (its furthest visible point) ahead, within ``reach_mm`` but no nearer
+        than ``blocked_view_mm`` (looking down the airway, not at its mouth from the parent):
+        the scope is as far in as it goes and sees the airway's end within reach, round a bend
+        that may hide the bifurcation itself (a short upper-lobe bronchus leaving at a right
+        angle). The landmark counts as reached instead of backing off into the same contact
+        again."""
+        cfg, s, cur = self.config, self._s, self.current_id
+        if s.step not in self.route.landmark_steps or \
+                not pred.visible(cur, cfg.visible_threshold):
+            return False
+        ref = pred.reference_cam_mm[cur]
+        ref_mm = float(np.linalg.norm(ref))
+        if not (ref[2] > 0 and cfg.blocked_view_mm <= ref_mm < cfg.reach_mm):
+            return False  # beyond reach, or only its mouth in view: not in it yet
+        name = self.route.landmark_name(cur)
+        if name not in s.reached:
+            s.reached.append(name)
+            events.append(("landmark", f"reached {name} (blocked {ref_mm:.0f} mm from its "
+                                       "furthest visible point)"))
+        return True
+
+    def _turn_round(self, events: list, robot: RobotReading) -> ControllerOutput:
+        """A landmark's step is done: end the route if it is the last, else go back."""
+        s = self._s
+        if self._next_id() is None:
+            s.mode = Mode.DONE
+            events.append(("done", "route ended; not reached: " + ", ".join(s.skipped)
+                           if s.skipped else "every landmark reached"))
+            return self._out(0.0, None, events, robot)
+        s.mode = Mode.BACKTRACK
+        return self._out(-self.config.backtrack_velocity_mm_s, (0.0, 0.0), events)
+
     def _note_passed(self, pred: AirwayPrediction, airway: int, events: list) -> None:
         """Mark landmarks on the way whose bifurcation comes within ``reach_mm``."""
         cfg, s = self.config, self._s
@@ -395,6 +430,8 @@ class TraversalController:
             events.append(("stuck", f"backing off {cfg.stuck_backoff_mm:g} mm"))
         elif robot.contact and s.mode == Mode.ADVANCE \
                 and robot.contact_force_n >= cfg.backoff_force_n:
+            if self._blocked_at_landmark(pred, events):
+                return self._turn_round(events, robot)
             s.contact_count += 1
             if s.contact_count > cfg.max_contacts:
                 n = s.contact_count
@@ -471,13 +508,7 @@ class TraversalController:
                 if name not in s.reached:
                     s.reached.append(name)
                     events.append(("landmark", f"reached {name}"))
-                if nxt is None:
-                    s.mode = Mode.DONE
-                    events.append(("done", "route ended; not reached: " + ", ".join(s.skipped)
-                                   if s.skipped else "every landmark reached"))
-                    return self._out(0.0, None, events, robot)
-                s.mode = Mode.BACKTRACK
-                return self._out(-cfg.backtrack_velocity_mm_s, (0.0, 0.0), events)
+                return self._turn_round(events, robot)
         elif nxt is not None and near_end and ref_mm < cfg.switch_mm \
                 and pred.visible(nxt, cfg.visible_threshold):
             s.step += 1

@@ -34,15 +34,17 @@ _LAYOUT = {
 }
 
 
-def small_tree() -> AirwayTree:
+def small_tree(layout: dict = _LAYOUT) -> AirwayTree:
     branches = []
-    for bid, (name, parent, a, b) in _LAYOUT.items():
+    for bid, (name, parent, a, b) in layout.items():
         a, b = np.array(a, float), np.array(b, float)
         n = max(2, int(np.linalg.norm(b - a) / 0.5) + 1)
         pts = a + np.linspace(0, 1, n)[:, None] * (b - a)
         tan = np.repeat(((b - a) / np.linalg.norm(b - a))[None], n, axis=0)
-        kids = tuple(k for k, v in _LAYOUT.items() if v[1] == bid)
-        gen = 0 if parent is None else 1 + (0 if parent == 0 else 1 + (parent == 4))
+        kids = tuple(k for k, v in layout.items() if v[1] == bid)
+        gen, up = 0, parent
+        while up is not None:
+            gen, up = gen + 1, layout[up][1]
         branches.append(Branch(bid, parent, kids, gen, name, pts, tan, np.full(n, 4.0)))
     return AirwayTree(tuple(branches))
 
@@ -243,6 +245,33 @@ def test_reaching_a_landmark_turns_round_and_backtracks_until_the_way_on_is_in_v
     out = c.step(prediction(0.4, {1: (0, 0, 15.0), 4: (5, 0, 30.0)}, {1}), reading(0.4, 105.0))
     assert out.mode == Mode.ADVANCE and c.current_id == 4
     assert "RUL" in c.landmarks_reached
+
+
+def test_blocked_looking_down_a_landmark_airway_within_reach_counts_it_reached():
+    """A bronchus leaving at a right angle: pressed into its mouth, the scope sees its end
+    12 mm ahead but not the bifurcation round the bend; it has got as far as it goes."""
+    tree = small_tree({**_LAYOUT, 9: ("RML-a", 7, (-30, 10, -145), (-35, 15, -150)),
+                       10: ("RML-b", 7, (-30, 10, -145), (-35, 5, -150))})
+    c = TraversalController(tree, plan_route(tree, ("RML",)))
+    c.step(prediction(0.0, {0: (0, 0, 30.0), 1: (-5, 0, 40.0)}, {0}), reading(0.0, 70.0))
+    c.step(prediction(0.1, {1: (0, 0, 20.0), 4: (-5, 0, 30.0)}, {1}), reading(0.1, 90.0))
+    c.step(prediction(0.2, {4: (0, 0, 20.0), 7: (-5, 0, 30.0)}, {4}), reading(0.2, 105.0))
+    assert c.current_id == 7
+    # only the RML's mouth in view (3 mm): not in it yet, back off as usual
+    out = c.step(prediction(0.3, {7: (1, 0, 3.0)}), reading(0.3, 120.0, contact=True,
+                                                            contact_force_n=0.3))
+    assert out.mode == Mode.BACKOFF and "RML" not in c.landmarks_reached
+    c.step(prediction(0.4, {7: (1, 0, 14.0)}), reading(0.4, 117.0))
+    # a grazing touch (below the back-off force): its bifurcation unseen, on it goes
+    out = c.step(prediction(0.5, {7: (-1, 0, 12.0)}), reading(0.5, 119.0, contact=True,
+                                                              contact_force_n=0.05))
+    assert out.mode == Mode.ADVANCE and "RML" not in c.landmarks_reached
+    # bent into it, its furthest visible point 12 mm ahead, the wall stops the scope
+    out = c.step(prediction(0.6, {7: (-1, 0, 12.0)}), reading(0.6, 120.0, contact=True,
+                                                              contact_force_n=0.3))
+    assert out.mode == Mode.DONE and "RML" in c.landmarks_reached
+    assert ("landmark", "reached RML (blocked 12 mm from its furthest visible point)") \
+        in out.events
 
 
 def test_an_airway_it_cannot_get_on_in_is_given_up_and_the_survey_goes_on():
