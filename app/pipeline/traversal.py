@@ -198,8 +198,8 @@ class _State:
     contact_count: int = 0
     reached: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
-    step_driven_s: float = 0.0  # driving time on the current route step (pauses excluded)
     driven_s: float = 0.0  # driving time since the start (pauses excluded): the timers' clock
+    step_since_s: float = 0.0  # driven_s when the current route step began
     last_tick_s: float | None = None
 
 
@@ -272,10 +272,10 @@ class TraversalController:
         events.append(("skip", f"giving up {what} ({reason}); not reached: "
                                f"{', '.join(lost) or 'none'}"))
         s.contact_count = 0
-        s.step_driven_s = 0.0
+        s.step_since_s = s.driven_s
         if leave is None:
             s.mode = Mode.DONE
-            events.append(("done", "route ended; not reached: " + ", ".join(s.skipped)))
+            events.append(("done", self._end_message()))
             return self._out(0.0, (0.0, 0.0), events)
         s.step = leave - 1  # the route's last step in the subtree: ``cur`` itself
         s.mode = Mode.BACKTRACK
@@ -304,13 +304,17 @@ class TraversalController:
                                        "furthest visible point)"))
         return True
 
+    def _end_message(self) -> str:
+        skipped = self._s.skipped
+        return ("route ended; not reached: " + ", ".join(skipped) if skipped
+                else "every landmark reached")
+
     def _turn_round(self, events: list, robot: RobotReading) -> ControllerOutput:
         """A landmark's step is done: end the route if it is the last, else go back."""
         s = self._s
         if self._next_id() is None:
             s.mode = Mode.DONE
-            events.append(("done", "route ended; not reached: " + ", ".join(s.skipped)
-                           if s.skipped else "every landmark reached"))
+            events.append(("done", self._end_message()))
             return self._out(0.0, None, events, robot)
         s.mode = Mode.BACKTRACK
         return self._out(-self.config.backtrack_velocity_mm_s, (0.0, 0.0), events)
@@ -416,9 +420,7 @@ class TraversalController:
             return self._out(0.0, None, robot=robot)
         events: list[tuple[str, str]] = []
         if s.last_tick_s is not None:  # a pause or a takeover between ticks does not count
-            tick = min(max(0.0, pred.t_s - s.last_tick_s), _MAX_TICK_S)
-            s.step_driven_s += tick
-            s.driven_s += tick
+            s.driven_s += min(max(0.0, pred.t_s - s.last_tick_s), _MAX_TICK_S)
         s.last_tick_s = pred.t_s
         now = s.driven_s
         # --- safety first: contact and stuck ------------------------------------------------
@@ -446,7 +448,7 @@ class TraversalController:
                     bend = self._steer(pred, self.current_id, robot)[1]
                 return self._out(-cfg.search_velocity_mm_s, bend, events, robot)
             s.mode = s.resume_mode if s.resume_mode != Mode.BACKOFF else Mode.ADVANCE
-        if s.mode in (Mode.ADVANCE, Mode.SEARCH) and s.step_driven_s > cfg.max_airway_s:
+        if s.mode in (Mode.ADVANCE, Mode.SEARCH) and now - s.step_since_s > cfg.max_airway_s:
             return self._give_up(f"{cfg.max_airway_s:g} s without getting through", events)
         cur = self.current_id
         nxt = self._next_id()
@@ -469,7 +471,7 @@ class TraversalController:
                 s.step += 1
             s.mode = Mode.ADVANCE
             s.contact_count = 0
-            s.step_driven_s = 0.0
+            s.step_since_s = s.driven_s
             events.append(("back", f"back in {self._name(self.current_id)}"))
             cur, nxt = self.current_id, self._next_id()
             if nxt is not None and nxt == self.tree[cur].parent_id:
@@ -514,7 +516,7 @@ class TraversalController:
             s.step += 1
             s.contact_count = 0
             s.entry_mm[nxt] = robot.insertion_mm
-            s.step_driven_s = 0.0
+            s.step_since_s = s.driven_s
             s.last_seen_s = now
             events.append(("switch", f"into {self.route.names.get(nxt, nxt)}"))
             cur = nxt
