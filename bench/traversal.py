@@ -1,7 +1,8 @@
 """Benchmark: autonomous registration surveys on the simulator (paper section III, Table II).
 
-``python bench/traversal.py --plan PLAN [--cases 6] [--drivers amapt amapt-nokl oracle]
-[--model PT] [--model-nokl PT]`` runs one headless survey per case (simulator seeds 0..N-1:
+``python bench/traversal.py --plan PLAN [--cases 6] [--first-case 0] [--drivers amapt amapt-nokl
+oracle] [--model PT] [--model-nokl PT]`` runs one headless survey per case (simulator seeds
+``--first-case`` on, 0..N-1 by default:
 patient pose, breathing phase, EM noise 0.5 mm / 0.5 deg, breathing on) for each driver:
 
 - ``amapt``: the AMAPT predictor on the simulated camera's frames (``--model``, default the
@@ -122,6 +123,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plan", type=Path, help="plan folder (default: plan the default phantom)")
     ap.add_argument("--cases", type=int, default=6)
+    ap.add_argument("--first-case", type=int, default=0, metavar="SEED",
+                    help="first simulator seed (default 0): other seeds check the same code on "
+                         "cases it was not developed on")
     ap.add_argument("--drivers", nargs="+", choices=DRIVERS, default=list(DRIVERS))
     ap.add_argument("--model", help="AMAPT weights (default data/amapt_default.pt)")
     ap.add_argument("--model-nokl", help="AMAPT weights trained without the KL term")
@@ -142,7 +146,7 @@ def main() -> None:
                 f"{'sd':>5s} {'max':>5s} {'time_s':>6s} {'TE_mm':>6s} {'conf':5s} {'wall_s':>6s} "
                 f"{'far_mm':>6s}")
         print(head)
-        for seed in range(args.cases):
+        for seed in range(args.first_case, args.first_case + args.cases):
             for d in drivers:
                 r = run_case(plan, anatomy, d, seed, work, models, args.time_limit)
                 rows.append(r)
