@@ -406,6 +406,7 @@ def cmd_traverse(args: argparse.Namespace) -> int:
                   "simulator's oracle perceiver", file=sys.stderr)
     cfg = SurveyConfig(seed=args.seed, perceiver=kind,
                        model_path=None if args.model is None else str(args.model),
+                       roll_views=args.roll_views or SurveyConfig.roll_views,
                        landmarks=tuple(args.landmarks) if args.landmarks else DEFAULT_LANDMARKS,
                        record_video=not args.no_video)
     cfg = dataclasses.replace(cfg, autopilot=dataclasses.replace(
@@ -452,6 +453,9 @@ def _add_traverse_parser(sub) -> None:
                    help="AMAPT network, or the simulator's oracle (true geometry; the upper "
                         "bound); auto: AMAPT when weights are found")
     p.add_argument("--model", type=Path, help="AMAPT weights (default data/amapt_default.pt)")
+    p.add_argument("--roll-views", type=int, choices=(1, 2, 4), default=None,
+                   help="quarter-turned views of each frame the AMAPT predictor averages "
+                        "(default 4; 1: the frame alone, the fastest)")
     p.add_argument("--landmarks", nargs="+", metavar="NAME",
                    help="airways to visit in order (default: RMB RUL BronInt RML RLL LMB LUL "
                         "LLL)")

@@ -60,6 +60,9 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 #: Registration targets for evaluation: the distal ends (bifurcations) of these airways.
+#: Quarter-turned views of each frame the AMAPT predictor averages (see
+#: :mod:`app.pipeline.amapt.predictor`).
+AMAPT_ROLL_VIEWS = 4
 TARGET_AIRWAYS = ("RUL", "BronInt", "RML", "LUL", "LLL", "Trachea")
 
 
@@ -118,9 +121,11 @@ def make_sim(plan: Plan, *, seed: int = 0, real_time: bool = False,
 
 
 def make_perceiver(kind: str, plan: Plan, world: SimWorld | None = None, *,
-                   model_path: str | os.PathLike | None = None) -> Perceiver:
-    """``"amapt"``: the predictor on ``model_path`` (default: the shipped weights);
-    ``"oracle"``: perfect labels from the simulator's truth (needs ``world``)."""
+                   model_path: str | os.PathLike | None = None,
+                   roll_views: int = AMAPT_ROLL_VIEWS) -> Perceiver:
+    """``"amapt"``: the predictor on ``model_path`` (default: the shipped weights), averaging
+    ``roll_views`` quarter-turned views of each frame; ``"oracle"``: perfect labels from the
+    simulator's truth (needs ``world``)."""
     if kind == "oracle":
         if world is None:
             raise ValueError("the oracle perceiver needs the simulated world (it reads its truth)")
@@ -135,7 +140,7 @@ def make_perceiver(kind: str, plan: Plan, world: SimWorld | None = None, *,
             raise FileNotFoundError(
                 f"no AMAPT weights at {path}: train them (spreg dataset, spreg train) and pass "
                 "--model, or use --perceiver oracle in simulation")
-        return AmaptPredictor(path, airways=len(plan.tree))
+        return AmaptPredictor(path, airways=len(plan.tree), roll_views=roll_views)
     raise ValueError(f"unknown perceiver {kind!r} (amapt or oracle)")
 
 
@@ -172,6 +177,7 @@ class SurveyConfig:
     seed: int = 0
     perceiver: str = "oracle"
     model_path: str | None = None
+    roll_views: int = AMAPT_ROLL_VIEWS
     landmarks: tuple[str, ...] = DEFAULT_LANDMARKS
     camera_rate_hz: float = 15.0  # one frame per perception: the predictor's >= 15 frames/s
     record_video: bool = True
@@ -233,7 +239,8 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
     sim = make_sim(plan, seed=cfg.seed, config=sim_cfg, phantom_dir=phantom_dir,
                    anatomy=anatomy)
     world, dev = sim.world, sim.devices
-    perc = perceiver or make_perceiver(cfg.perceiver, plan, world, model_path=cfg.model_path)
+    perc = perceiver or make_perceiver(cfg.perceiver, plan, world, model_path=cfg.model_path,
+                                       roll_views=cfg.roll_views)
     if wrap_perceiver is not None:
         perc = wrap_perceiver(perc, world)
     route = plan_route(plan.tree, cfg.landmarks)

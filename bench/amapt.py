@@ -26,6 +26,11 @@ tree (the same airways on a surface that is not the plan's). From one to the nex
 difference to the benchmark's frames is added: the camera's look, its texture, the true
 anatomy; the tube model tells a surface the network learned from airways it learned.
 
+``--roll-views 1 4`` scores each model once per number of quarter-turned views per frame
+(:class:`~app.pipeline.amapt.predictor.AmaptPredictor`'s ``roll_views``: the frame and its
+turns run as one batch, the answers turned back and averaged); the frames per second are
+then those of the whole batch.
+
 ``--turn-fraction F`` makes that share of the held-out poses turn poses (near a bifurcation,
 looking part of the way into a child, as while the robot turns into it); the default 0 keeps
 the benchmark's poses, the same as every earlier run.
@@ -171,9 +176,10 @@ def domain_gap(model: Path, n: int, seed: int, plan_dir: Path,
     return [{"variant": name, **evaluate(model, make())} for name, make in ways.items()]
 
 
-def evaluate(model_path: Path, data: dict) -> dict:
-    """Metrics and inference speed of one model on the held-out frames."""
-    pred = AmaptPredictor(model_path, num_threads=None)
+def evaluate(model_path: Path, data: dict, roll_views: int = 1) -> dict:
+    """Metrics and inference speed of one model on the held-out frames, each frame run as
+    ``roll_views`` quarter-turned views (the predictor's test-time augmentation)."""
+    pred = AmaptPredictor(model_path, num_threads=None, roll_views=roll_views)
     n = len(data["images"])
     p_vis, p_sub, pos, direc, times = [], [], [], [], []
     pred.predict(data["images"][0], 0.0, 0)  # warm-up
@@ -194,7 +200,7 @@ def evaluate(model_path: Path, data: dict) -> dict:
                            labels, data["airways"])
     cfg = pred.model.config
     return {"model": str(model_path), "backbone": cfg.backbone,
-            "input_px": list(cfg.image_size), **m.report(),
+            "input_px": list(cfg.image_size), "roll_views": roll_views, **m.report(),
             "inference_ms_median": 1e3 * float(np.median(times)),
             "inference_fps": 1.0 / float(np.median(times))}
 
@@ -227,10 +233,11 @@ def train_both(work: Path, frames: int, size: int, budget_min: float, lr: float,
     return paths[0], paths[1]
 
 
-COLUMNS = [("variant", "{:<8}"), ("is_vis_f1", "{:>9.3f}"), ("sub_vis_f1", "{:>10.3f}"),
+COLUMNS = [("variant", "{:<8}"), ("roll_views", "{:>5d}"), ("is_vis_f1", "{:>9.3f}"),
+           ("sub_vis_f1", "{:>10.3f}"),
            ("position_error_median_mm", "{:>7.2f}"), ("orientation_error_median_deg", "{:>8.1f}"),
            ("inference_fps", "{:>6.1f}"), ("n_visible", "{:>9d}")]
-HEADERS = ["variant", "isVis_F1", "subVis_F1", "pos_mm", "orient_deg", "fps", "n_visible"]
+HEADERS = ["variant", "views", "isVis_F1", "subVis_F1", "pos_mm", "orient_deg", "fps", "n_visible"]
 
 
 def main() -> None:
@@ -251,6 +258,9 @@ def main() -> None:
     ap.add_argument("--turn-fraction", type=float, default=0.0, metavar="F",
                     help="share of held-out poses near a bifurcation looking part of the way "
                          "into a child (default 0: the benchmark's poses, along the centerline)")
+    ap.add_argument("--roll-views", type=int, nargs="+", choices=(1, 2, 4), default=[1],
+                    metavar="V", help="score each model with each of these numbers of "
+                    "quarter-turned views per frame (1, 2, 4; default 1: the frame alone)")
     ap.add_argument("--train", action="store_true", help="make both models first")
     ap.add_argument("--work", type=Path, default=cache_root() / "amapt_bench",
                     help="folder for --train's data set and models")
@@ -284,7 +294,8 @@ def main() -> None:
     print(f"{args.n} held-out simulated-camera frames in {time.perf_counter() - t0:.0f} s; "
           f"{int(data['is_vis'][:, data['airways']].sum())} visible (frame, airway) pairs of "
           f"generations 0-3")
-    rows = [{"variant": name, **evaluate(Path(path), data)} for name, path in models.items()]
+    rows = [{"variant": name, **evaluate(Path(path), data, views)}
+            for name, path in models.items() for views in args.roll_views]
     print(f"CPU: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (fps is this "
           "machine's, shared)")
     print(" ".join(f"{h:>{len(fmt.format(rows[0][c]))}}" for h, (c, fmt) in
@@ -297,7 +308,7 @@ def main() -> None:
                          args.seed, args.gap, poses)
         print("domain gap (same poses, the first model):")
         for r in gap:
-            print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[1:5]))
+            print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[2:6]))
     OUT.mkdir(exist_ok=True)
     report = {"held_out": {"n_frames": args.n, "seed": args.seed, "camera": "SimCameraCore "
                            "224 x 224 px, 60 deg", "poses": "inside generations 0-3",

@@ -91,3 +91,27 @@ def test_a_wrapped_perceiver_sees_the_world_and_drives(small_plan, tmp_path):
     calls.clear()
     blind = run_survey(plan, tmp_path / "blind", cfg, wrap_perceiver=Blind)
     assert not blind.completed and "lost" in (blind.status.reason or "") and calls
+
+
+def test_the_amapt_perceiver_averages_four_roll_views_unless_told(small_plan, tmp_path):
+    import torch
+
+    from app.pipeline.amapt.model import AmaptModel, save_model
+    from app.survey import AMAPT_ROLL_VIEWS, make_perceiver
+
+    torch.manual_seed(0)
+    weights = save_model(AmaptModel("resnet18", max_airways=8, d_model=16, image_size=(64, 64),
+                                    head_hidden=8), tmp_path / "tiny.pt")
+    plan = load_plan(small_plan)
+    threads = torch.get_num_threads()  # the predictor sets the process-wide count
+    try:
+        default = make_perceiver("amapt", plan, model_path=weights)
+        alone = make_perceiver("amapt", plan, model_path=weights, roll_views=1)
+    finally:
+        torch.set_num_threads(threads)
+    assert AMAPT_ROLL_VIEWS == 4 and default.roll_views == 4 and alone.roll_views == 1
+    frame = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    assert default.forward(frame).position_mm.shape[0] == 4  # one batch of the four views
+    assert alone.forward(frame).position_mm.shape[0] == 1
+    with pytest.raises(FileNotFoundError, match="--model"):
+        make_perceiver("amapt", plan, model_path=tmp_path / "missing.pt")

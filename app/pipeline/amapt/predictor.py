@@ -11,6 +11,17 @@ the outputs in ``cam`` are too) and run under :func:`torch.inference_mode`. With
 network (resnet18 at 160 x 160 px) one frame takes about 20 ms on 2 CPU cores: 50 frames/s,
 measured by ``bench/amapt.py``. ``num_threads`` sets torch's intra-op threads, which is a
 process-wide setting.
+
+Roll views (test-time augmentation). The camera's roll is arbitrary (the training poses draw
+it uniformly), so the same scene rolled by a quarter turn is another valid input whose answer,
+turned back, estimates the same labels. With ``roll_views=4`` each frame is run as one batch
+of its four quarter turns (``np.rot90``: exact on the square input, whose principal point is
+its centre); the probabilities are averaged, and so are the points and directions after each
+is turned back into the frame's ``cam``. The views' errors are partly independent, so their
+mean is better than any one of them: on the 1,000 benchmark frames the nineteenth model scores
+0.862 isVis F1, 0.817 subVis F1, 2.70 mm and 6.8 deg alone and 0.890, 0.835, 2.14 mm and
+5.5 deg with four views (``bench/amapt.py --roll-views``), at about 1.8 times the time of one
+(batch of 4 against 1).
 """
 
 from __future__ import annotations
@@ -33,7 +44,9 @@ __all__ = [
     "attention_overlay",
     "default_model_path",
     "pitch_yaw_to",
+    "quarter_turns",
     "token_attention_map",
+    "unturn_camera_vectors",
 ]
 
 #: The shipped weights, relative to the repository root.
@@ -55,6 +68,46 @@ class AmaptPrediction(AirwayPrediction):
     """
 
     attention_hw: NDArray[np.float32] | None = None
+
+
+#: Numbers of roll views :class:`AmaptPredictor` takes: the frame alone, it and its half
+#: turn, or its four quarter turns.
+ROLL_VIEWS = (1, 2, 4)
+
+
+def _turns(views: int) -> tuple[int, ...]:
+    if views not in ROLL_VIEWS:
+        raise ValueError(f"roll_views must be one of {ROLL_VIEWS}, got {views}")
+    return (0, 2) if views == 2 else tuple(range(views))
+
+
+def quarter_turns(image: NDArray, views: int) -> NDArray:
+    """(V, H, W, C) the square ``image`` (H, W, C) turned by each view's quarter turns
+    (``np.rot90`` on the first two axes: 0, 2 for two views; 0, 1, 2, 3 for four)."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[0] != img.shape[1]:
+        raise ValueError(f"roll views need a square (H, W, C) image, got shape {img.shape}")
+    return np.stack([np.rot90(img, k, axes=(0, 1)) for k in _turns(views)])
+
+
+def unturn_camera_vectors(vectors: NDArray, views: int) -> NDArray:
+    """(V, ..., 3) vectors in the ``cam`` frames of the views of :func:`quarter_turns`, back in
+    the unturned frame's ``cam``.
+
+    ``np.rot90`` once (counter-clockwise on the screen) shows the point ``(x, y, z)`` of
+    ``cam`` (x right, y down, z forward) at ``(y, -x, z)``; each quarter turn is undone by
+    ``(x', y') -> (-y', x')``.
+    """
+    vec = np.array(vectors, dtype=np.float64, copy=True)
+    turns = _turns(views)
+    if vec.shape[0] != len(turns) or vec.shape[-1] != 3:
+        raise ValueError(f"expected ({len(turns)}, ..., 3) vectors, got shape {vec.shape}")
+    for i, k in enumerate(turns):
+        x, y = vec[i, ..., 0].copy(), vec[i, ..., 1].copy()
+        c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][k]  # cos, sin of k quarter turns
+        vec[i, ..., 0] = c * x - s * y
+        vec[i, ..., 1] = s * x + c * y
+    return vec
 
 
 def token_attention_map(output: AmaptOutput, index: int = 0) -> NDArray[np.float32]:
@@ -85,11 +138,14 @@ class AmaptPredictor:
     airways : the plan's airway count (its ids are 0..airways-1): the network has outputs for
         every id up to its ``max_airways``, but those the plan has not are never trained (their
         labels do not exist) and say nothing, so they are reported invisible. None: all.
+    roll_views : 1, 2 or 4 quarter-turned views of each frame averaged (see the module notes);
+        needs a square network input.
     """
 
     def __init__(self, model_path: str | os.PathLike, device: str | torch.device = "cpu",
                  threshold: float = 0.5, num_threads: int | None = None,
-                 airways: int | None = None) -> None:
+                 airways: int | None = None, roll_views: int = 1) -> None:
+        _turns(roll_views)
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold}")
         if airways is not None and airways < 1:
@@ -103,6 +159,10 @@ class AmaptPredictor:
         self.model_path = Path(model_path)
         self.threshold = float(threshold)
         self.airways = None if airways is None else min(int(airways), self.model.max_airways)
+        h, w = self.model.config.image_size
+        if roll_views > 1 and h != w:
+            raise ValueError(f"roll views need a square network input, this one is {h} x {w}")
+        self.roll_views = int(roll_views)
         self.last_output: AmaptOutput | None = None
 
     @classmethod
@@ -127,28 +187,41 @@ class AmaptPredictor:
         h, w = self.image_size
         if img.shape[:2] != (h, w):
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        if self.roll_views > 1:
+            img = quarter_turns(img, self.roll_views)
         return preprocess(img, device=self.device)
 
     def forward(self, image: NDArray[np.uint8]) -> AmaptOutput:
-        """The raw network output for one (H, W, 3) uint8 RGB frame (batch of one)."""
+        """The raw network output for one (H, W, 3) uint8 RGB frame: a batch of one, or of
+        its ``roll_views`` turned views (the unturned frame first), each in its own ``cam``."""
         with torch.inference_mode():
             out = self.model(self._input(image))
         self.last_output = out
         return out
 
     def predict(self, image: NDArray[np.uint8], t_s: float, frame_index: int) -> AmaptPrediction:
-        """The :class:`~app.pipeline.perception.Perceiver` call: one frame's prediction."""
+        """The :class:`~app.pipeline.perception.Perceiver` call: one frame's prediction (the
+        mean over the roll views; the attention is the unturned frame's)."""
         out = self.forward(image)
-        p_vis = out.is_vis_prob[0].double().cpu().numpy()
-        p_sub = out.sub_vis_prob[0].double().cpu().numpy()
+        p_vis = out.is_vis_prob.double().cpu().numpy().mean(axis=0)
+        p_sub = out.sub_vis_prob.double().cpu().numpy().mean(axis=0)
+        pos = out.position_mm.double().cpu().numpy()
+        direc = out.direction.double().cpu().numpy()
+        if self.roll_views > 1:
+            pos = unturn_camera_vectors(pos, self.roll_views)
+            direc = unturn_camera_vectors(direc, self.roll_views)
+        pos = pos.mean(axis=0)
+        mean_dir = direc.mean(axis=0)
+        norm = np.linalg.norm(mean_dir, axis=-1, keepdims=True)
+        # views that cancel out leave no direction: keep the unturned frame's own
+        direc = np.where(norm > 1e-6, mean_dir / np.maximum(norm, 1e-6), direc[0])
         if self.airways is not None:  # ids the plan has not: no label ever trained them
             p_vis[self.airways:] = 0.0
             p_sub[self.airways:] = 0.0
         return AmaptPrediction(
             t_s=float(t_s), frame_index=int(frame_index),
             p_visible=p_vis, p_sub_visible=p_sub,
-            reference_cam_mm=out.position_mm[0].double().cpu().numpy(),
-            direction_cam=out.direction[0].double().cpu().numpy(),
+            reference_cam_mm=pos, direction_cam=direc,
             attention_hw=token_attention_map(out))
 
     def visible_ids(self, prediction: AirwayPrediction) -> list[int]:

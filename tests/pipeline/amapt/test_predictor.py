@@ -16,9 +16,12 @@ from app.pipeline.amapt.predictor import (
     attention_overlay,
     default_model_path,
     pitch_yaw_to,
+    quarter_turns,
     token_attention_map,
+    unturn_camera_vectors,
 )
 from app.pipeline.perception import AirwayPrediction, Perceiver, steering_angles
+from app.pipeline.render import CameraModel
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +126,59 @@ def test_default_model_path(monkeypatch):
     monkeypatch.setattr(predictor_module, "default_model_path", lambda: None)
     with pytest.raises(FileNotFoundError, match="spreg train"):
         AmaptPredictor.default()
+
+
+def test_a_point_seen_in_each_quarter_turned_view_turns_back_to_the_same_point():
+    """Mark the pixel where a camera point projects, turn the frame, find the mark in each
+    view and back-project it at the same depth: unturned, it is the point again."""
+    cam = CameraModel(33, 33, math.radians(60))
+    k = cam.K
+    point = np.array([4.0, -2.5, 20.0])  # right of and above the axis
+    u, v = (k[:2, :2] @ (point[:2] / point[2]) + k[:2, 2]).round().astype(int)
+    frame = np.zeros((33, 33, 3), np.uint8)
+    frame[v, u] = 255
+    views = quarter_turns(frame, 4)
+    assert views.shape == (4, 33, 33, 3)
+    seen = []
+    for view in views:
+        rows, cols = np.nonzero(view[..., 0])
+        ray = np.linalg.solve(k, [cols[0], rows[0], 1.0])
+        seen.append(ray * point[2])
+    snapped = np.linalg.solve(k, [u, v, 1.0]) * point[2]  # the mark's own pixel centre
+    back = unturn_camera_vectors(np.array(seen), 4)
+    np.testing.assert_allclose(back, np.repeat(snapped[None], 4, axis=0), atol=1e-9)
+    assert not np.allclose(seen[1], snapped)  # the turned views do see it elsewhere
+    two = unturn_camera_vectors(np.array([seen[0], seen[2]]), 2)
+    np.testing.assert_allclose(two, np.repeat(snapped[None], 2, axis=0), atol=1e-9)
+
+
+def test_roll_views_average_the_turned_views_and_turn_with_the_frame(model_file):
+    single = AmaptPredictor(model_file, num_threads=1)
+    four = AmaptPredictor(model_file, num_threads=1, roll_views=4)
+    frame = _frame(64, 64, seed=5)
+    views = [single.predict(np.ascontiguousarray(np.rot90(frame, k)), 0.0, 0) for k in range(4)]
+    got = four.predict(frame, 0.0, 0)
+    np.testing.assert_allclose(got.p_visible, np.mean([p.p_visible for p in views], axis=0),
+                               atol=1e-5)
+    turned_back = unturn_camera_vectors(np.array([p.reference_cam_mm for p in views]), 4)
+    np.testing.assert_allclose(got.reference_cam_mm, turned_back.mean(axis=0), atol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(got.direction_cam, axis=1), 1.0, atol=1e-6)
+    # the same scene rolled a quarter turn: the same four views, so the same probabilities,
+    # and the points as that roll shows them
+    rolled = four.predict(np.ascontiguousarray(np.rot90(frame)), 0.0, 0)
+    np.testing.assert_allclose(rolled.p_visible, got.p_visible, atol=1e-5)
+    x, y, z = got.reference_cam_mm.T
+    np.testing.assert_allclose(rolled.reference_cam_mm, np.stack([y, -x, z], axis=1), atol=1e-3)
+    assert got.attention_hw.shape == views[0].attention_hw.shape
+
+
+def test_roll_views_must_be_one_two_or_four(model_file, tmp_path):
+    with pytest.raises(ValueError, match="roll_views"):
+        AmaptPredictor(model_file, roll_views=3)
+    with pytest.raises(ValueError, match="square"):
+        quarter_turns(np.zeros((4, 6, 3), np.uint8), 4)
+    torch.manual_seed(0)
+    wide = AmaptModel("resnet18", max_airways=4, d_model=16, image_size=(64, 96), head_hidden=8)
+    path = save_model(wide, tmp_path / "wide.pt")
+    with pytest.raises(ValueError, match="square"):
+        AmaptPredictor(path, roll_views=2)
