@@ -26,7 +26,8 @@ tree (the same airways on a surface that is not the plan's). From one to the nex
 difference to the benchmark's frames is added: the camera's look, its texture, the true
 anatomy; the tube model tells a surface the network learned from airways it learned.
 
-``--roll-views 1 4`` scores each model once per number of quarter-turned views per frame
+``--roll-views 1 4`` (the default: the frame alone, and the workstation's four views) scores
+each model once per number of quarter-turned views per frame
 (:class:`~app.pipeline.amapt.predictor.AmaptPredictor`'s ``roll_views``: the frame and its
 turns run as one batch, the answers turned back and averaged); the frames per second are
 then those of the whole batch.
@@ -70,6 +71,7 @@ from app.pipeline.amapt.predictor import AmaptPredictor, default_model_path
 from app.pipeline.amapt.train import TrainConfig, eval_airway_mask, perception_metrics, train
 from app.pipeline.phantom import PhantomConfig, build_phantom, cache_root, cones_mesh
 from app.pipeline.render import CameraModel, EndoscopeRenderer
+from app.survey import SurveyConfig
 
 OUT = Path(__file__).resolve().parent / "out"
 SIM_CAMERA = CameraModel(224, 224, math.radians(60))  # the simulator's default camera
@@ -258,9 +260,10 @@ def main() -> None:
     ap.add_argument("--turn-fraction", type=float, default=0.0, metavar="F",
                     help="share of held-out poses near a bifurcation looking part of the way "
                          "into a child (default 0: the benchmark's poses, along the centerline)")
-    ap.add_argument("--roll-views", type=int, nargs="+", choices=(1, 2, 4), default=[1],
-                    metavar="V", help="score each model with each of these numbers of "
-                    "quarter-turned views per frame (1, 2, 4; default 1: the frame alone)")
+    ap.add_argument("--roll-views", type=int, nargs="+", choices=(1, 2, 4),
+                    default=[1, SurveyConfig.roll_views], metavar="V",
+                    help="score each model with each of these numbers of quarter-turned views "
+                         "per frame (1, 2, 4; default 1 and the workstation's 4)")
     ap.add_argument("--train", action="store_true", help="make both models first")
     ap.add_argument("--work", type=Path, default=cache_root() / "amapt_bench",
                     help="folder for --train's data set and models")
