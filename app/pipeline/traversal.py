@@ -165,7 +165,7 @@ class ControllerConfig:
     max_search_mm: float = 60.0
     max_search_s: float = 20.0
     waypoint_depth: int = 2
-    waypoint_pass_mm: float = 6.0
+    waypoint_pass_mm: float = 3.0
     max_contacts: int = 12
     max_airway_s: float = 30.0
     backoff_force_n: float = 0.12
