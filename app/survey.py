@@ -59,10 +59,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: Registration targets for evaluation: the distal ends (bifurcations) of these airways.
 #: Quarter-turned views of each frame the AMAPT predictor averages (see
 #: :mod:`app.pipeline.amapt.predictor`).
 AMAPT_ROLL_VIEWS = 4
+#: Registration targets for evaluation: the distal ends (bifurcations) of these airways.
 TARGET_AIRWAYS = ("RUL", "BronInt", "RML", "LUL", "LLL", "Trachea")
 
 

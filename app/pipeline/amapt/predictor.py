@@ -20,9 +20,9 @@ of its four quarter turns (``np.rot90``: exact on the square input, whose princi
 its centre); the probabilities are averaged, and so are the points and directions after each
 is turned back into the frame's ``cam``. The views' errors are partly independent, so their
 mean is better than any one of them: on the 1,000 benchmark frames the nineteenth model scores
-0.862 isVis F1, 0.817 subVis F1, 2.70 mm and 6.8 deg alone and 0.890, 0.835, 2.14 mm and
-5.5 deg with four views (``bench/amapt.py --roll-views``), at about 1.8 times the time of one
-(batch of 4 against 1).
+0.862 isVis F1, 0.817 subVis F1, 2.70 mm and 6.8 deg alone and 0.889, 0.835, 2.14 mm and
+5.5 deg with four views (``bench/amapt.py --roll-views``), at about 2.7 times the time of one
+(19 against 52 frames/s on 2 cores).
 """
 
 from __future__ import annotations
