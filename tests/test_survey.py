@@ -26,8 +26,10 @@ def small_plan(tmp_path_factory):
 
 def test_traverse_reaches_the_landmarks_records_and_registers(small_plan, tmp_path, capsys):
     out = tmp_path / "session"
+    # BronInt too: on this coarse plan the RUL is short, and the registration's confidence
+    # asks for 10 mm of trajectory in each of three airways beyond the trachea
     rc = main(["traverse", "--plan", str(small_plan), "--sim", "--seed", "3", "--out", str(out),
-               "--perceiver", "oracle", "--landmarks", "RUL", "LMB", "--quiet"])
+               "--perceiver", "oracle", "--landmarks", "RUL", "BronInt", "LMB", "--quiet"])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "survey done" in text and "confidence high" in text
@@ -36,7 +38,7 @@ def test_traverse_reaches_the_landmarks_records_and_registers(small_plan, tmp_pa
     em_t = session.em.t_s
     assert 19.5 <= (len(em_t) - 1) / (em_t[-1] - em_t[0]) <= 20.5  # the tracker's 20 Hz
     kinds = [e.kind for e in session.events]
-    assert kinds.count("landmark") >= 3 and "done" in kinds  # carina, RMB, RUL, LMB
+    assert kinds.count("landmark") >= 4 and "done" in kinds  # carina, RUL, BronInt, LMB
     result = json.loads((out / "registration.json").read_text())
     truth = json.loads((out / "ground_truth.json").read_text())
     assert result["format"] == "spreg-registration" and result["confidence"] == "high"

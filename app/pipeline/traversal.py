@@ -165,7 +165,9 @@ class ControllerConfig:
     max_search_mm: float = 60.0
     max_search_s: float = 20.0
     waypoint_depth: int = 2
-    waypoint_pass_mm: float = 3.0
+    # a bifurcation seen nearer is passed: networks put it 2-3 mm too far, and held to 3 mm
+    # such a waypoint at the carina carries the tip on past the main bronchus to enter
+    waypoint_pass_mm: float = 6.0
     max_contacts: int = 12
     max_airway_s: float = 30.0
     backoff_force_n: float = 0.12
