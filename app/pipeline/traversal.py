@@ -155,6 +155,8 @@ class ControllerConfig:
     visible_threshold: float = 0.5
     lost_threshold: float = 0.3
     lost_after_s: float = 0.3
+    turn_hold_s: float = 1.0  # lost mid-turn: the most the hold waits for the bend to settle
+    turn_settled_rad: float = math.radians(2.0)
     search_velocity_mm_s: float = 5.0
     backtrack_velocity_mm_s: float = 10.0
     backtrack_margin_mm: float = 5.0
@@ -203,6 +205,7 @@ class _State:
     driven_s: float = 0.0  # driving time since the start (pauses excluded): the timers' clock
     step_since_s: float = 0.0  # driven_s when the current route step began
     last_tick_s: float | None = None
+    bend_target: tuple[float, float] | None = None  # the last steering command (advancing)
 
 
 class TraversalController:
@@ -421,6 +424,8 @@ class TraversalController:
         if s.mode in (Mode.DONE, Mode.ABORTED):
             return self._out(0.0, None, robot=robot)
         events: list[tuple[str, str]] = []
+        # the last tick's steering command lives on only through an advance or a hold
+        held, s.bend_target = s.bend_target, None
         if s.last_tick_s is not None:  # a pause or a takeover between ticks does not count
             s.driven_s += min(max(0.0, pred.t_s - s.last_tick_s), _MAX_TICK_S)
         s.last_tick_s = pred.t_s
@@ -494,14 +499,17 @@ class TraversalController:
             else:
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
         if not seen:
-            if now - s.last_seen_s >= cfg.lost_after_s:
+            if now - s.last_seen_s >= cfg.lost_after_s and not self._turning(held, robot, now):
                 s.mode = Mode.SEARCH
                 s.search_from_mm = robot.insertion_mm
                 s.search_since_s = now
                 events.append(("lost", f"{self.route.names.get(cur, cur)} out of view: "
                                        "retracting"))
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
-            return self._out(0.0, None, events, robot)  # hold a moment
+            # hold a moment, finishing the turn last commanded: the view turns on toward
+            # where the airway was seen instead of freezing half-way into a side branch
+            s.bend_target = held
+            return self._out(0.0, held, events, robot)
         # --- advance ------------------------------------------------------------------------
         self._note_passed(pred, cur, events)
         ref_mm = float(np.linalg.norm(pred.reference_cam_mm[cur]))
@@ -525,4 +533,18 @@ class TraversalController:
         v, bend = self._steer(pred, cur, robot)
         if robot.contact:  # sliding along the wall: slow down, keep turning
             v *= cfg.contact_velocity_fraction
+        s.bend_target = bend
         return self._out(v, bend, events)
+
+    def _turning(self, target: tuple[float, float] | None, robot: RobotReading,
+                 now: float) -> bool:
+        """While the airway is out of view: the bend is still on its way to ``target``, the
+        last steering command (for at most ``turn_hold_s`` since the airway was last seen).
+        A side branch leaving at a steep angle often drops out of view mid-turn, the scope
+        at its mouth looking at its wall; retracting then throws the turn away, finishing it
+        shows the lumen again."""
+        s, cfg = self._s, self.config
+        if target is None or now - s.last_seen_s >= cfg.turn_hold_s:
+            return False
+        gap = max(abs(target[0] - robot.pitch_rad), abs(target[1] - robot.yaw_rad))
+        return gap > cfg.turn_settled_rad

@@ -164,6 +164,33 @@ def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search_not_
     assert out.mode == Mode.ABORTED and "5 s of searching" in out.events[-1][1]
 
 
+def test_lost_mid_turn_finishes_the_turn_before_retracting():
+    """An airway that drops out of view while the tip turns toward it: the hold keeps
+    commanding the last bend (not the bend reached so far), and the retraction waits until
+    the bend has settled there, or until ``turn_hold_s`` has passed."""
+    tree = small_tree()
+    cfg = ControllerConfig(lost_after_s=0.3, turn_hold_s=1.0)
+    c = TraversalController(tree, plan_route(tree), cfg)
+    seen = {0: (20.0, 0, 20.0)}  # 45 degrees off to the right
+    turn = c.step(prediction(0.0, seen), reading(0.0, 10.0))
+    assert turn.yaw_rad > 0.3 and turn.insertion_velocity_mm_s > 0
+    target = (turn.pitch_rad, turn.yaw_rad)
+    # lost; the robot has turned only part of the way
+    for t, yaw in ((0.1, 0.05), (0.3, 0.15), (0.5, 0.25)):
+        out = c.step(prediction(t, {}), reading(t, 10.2, yaw=yaw))
+        assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s == 0.0
+        assert (out.pitch_rad, out.yaw_rad) == pytest.approx(target)
+    # settled at the commanded bend (0.6 s lost): now it retracts
+    out = c.step(prediction(0.6, {}), reading(0.6, 10.2, yaw=target[1]))
+    assert out.mode == Mode.SEARCH and out.insertion_velocity_mm_s < 0
+    # a bend that never gets there (a wall in the way) stops the hold after turn_hold_s
+    c = TraversalController(tree, plan_route(tree), cfg)
+    c.step(prediction(0.0, seen), reading(0.0, 10.0))
+    for t in (0.1, 0.4, 0.7, 0.9):
+        assert c.step(prediction(t, {}), reading(t, 10.2, yaw=0.1)).mode == Mode.ADVANCE
+    assert c.step(prediction(1.1, {}), reading(1.1, 10.2, yaw=0.1)).mode == Mode.SEARCH
+
+
 def test_seen_and_lost_have_two_thresholds():
     """Advancing, the airway stays in view while its probability wavers above
     lost_threshold; once lost, it must climb back to visible_threshold to count as found."""
