@@ -23,7 +23,9 @@ knows no device) and returns a command:
   Seen and lost have two thresholds (hysteresis): an airway comes into view at
   ``visible_threshold`` and, while the scope advances in it, stays in view until its
   probability falls below ``lost_threshold`` for ``lost_after_s``, so a probability that
-  wavers about one threshold does not make the scope retract and advance in turn;
+  wavers about one threshold does not make the scope retract and advance in turn. Lost in
+  mid-turn, the scope first holds still and finishes the bend last commanded (until it is
+  within ``turn_settled_rad``, for at most ``turn_hold_s``) before it retracts;
 - *go back*: to reach the next landmark through a parent, retract (bending relaxed) until the
   insertion depth is ``backtrack_margin_mm`` shallower than where the scope entered the airway
   it is leaving (the robot's own insertion reading), and the next airway is in view;
