@@ -5,7 +5,8 @@ Subcommands available now: ``demo`` (the browser workstation on the embedded pha
 (write a synthetic chest CT with its ground truth), ``plan`` (segmentation, centerline tree,
 surfaces), ``sim`` (a picture of the simulator's camera beside the virtual bronchoscopy) and
 ``info`` (load a CT and describe it), ``dataset`` (labelled AMAPT training frames),
-``register`` (DA-ICP of a trajectory to a centerline).
+``train`` and ``average`` (AMAPT weights: train, average fine-tunes), ``traverse`` (a
+simulated autonomous survey), ``register`` (DA-ICP of a trajectory to a centerline).
 """
 
 from __future__ import annotations
@@ -311,6 +312,15 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_average(args: argparse.Namespace) -> int:
+    from app.pipeline.amapt.model import average_models, save_model
+
+    model, tree = average_models(args.models, args.weights)
+    out = save_model(model, args.out, half=args.half, trained_on=tree)
+    print(f"wrote {out}: the average of {len(args.models)} models")
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -385,6 +395,17 @@ def _add_train_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
+    p = sub.add_parser("average", help="average the weights of AMAPT fine-tunes of one start",
+                       description="Write the weight average ('model soup') of AMAPT models of "
+                                   "the same network and airway tree, fine-tuned from one "
+                                   "start (on other data or with other options).")
+    p.add_argument("models", type=Path, nargs="+", metavar="MODEL", help="model files (2+)")
+    p.add_argument("--out", required=True, type=Path, metavar="MODEL_PT")
+    p.add_argument("--weights", type=float, nargs="+", metavar="W",
+                   help="one weight per model (default: equal)")
+    p.add_argument("--half", action="store_true", help="write float16")
+    p.set_defaults(func=cmd_average)
+
 
 def cmd_traverse(args: argparse.Namespace) -> int:
     from app.pipeline.plan import load_plan
@@ -398,12 +419,23 @@ def cmd_traverse(args: argparse.Namespace) -> int:
     kind = args.perceiver
     if kind == "auto":
         from app.pipeline.amapt.predictor import default_model_path
+        from app.survey import WeightsPlanMismatch, check_weights_fit_plan
 
-        found = args.model is not None or default_model_path() is not None
-        kind = "amapt" if found else "oracle"
-        if not found:
+        shipped = default_model_path()
+        found = args.model is not None or shipped is not None
+        if args.model is None and shipped is not None:
+            try:
+                check_weights_fit_plan(shipped, plan)
+            except WeightsPlanMismatch:
+                found = False
+                print(f"note: the shipped AMAPT weights ({shipped.name}) were trained on the "
+                      "default phantom's plan, not this one: driving with the simulator's "
+                      "oracle perceiver (pass --model with weights trained for this plan)",
+                      file=sys.stderr)
+        elif not found:
             print("note: no AMAPT weights (data/amapt_default.pt or --model): driving with the "
                   "simulator's oracle perceiver", file=sys.stderr)
+        kind = "amapt" if found else "oracle"
     cfg = SurveyConfig(seed=args.seed, perceiver=kind,
                        model_path=None if args.model is None else str(args.model),
                        roll_views=args.roll_views or SurveyConfig.roll_views,

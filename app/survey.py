@@ -49,6 +49,8 @@ __all__ = [
     "SimSession",
     "SurveyConfig",
     "SurveyResult",
+    "WeightsPlanMismatch",
+    "check_weights_fit_plan",
     "find_phantom_truth",
     "make_perceiver",
     "make_sim",
@@ -140,8 +142,31 @@ def make_perceiver(kind: str, plan: Plan, world: SimWorld | None = None, *,
             raise FileNotFoundError(
                 f"no AMAPT weights at {path}: train them (spreg dataset, spreg train) and pass "
                 "--model, or use --perceiver oracle in simulation")
+        check_weights_fit_plan(path, plan)
         return AmaptPredictor(path, airways=len(plan.tree), roll_views=roll_views)
     raise ValueError(f"unknown perceiver {kind!r} (amapt or oracle)")
+
+
+class WeightsPlanMismatch(ValueError):
+    """AMAPT weights trained on another airway tree than the plan's."""
+
+
+def check_weights_fit_plan(model_path: str | os.PathLike, plan: Plan) -> None:
+    """Raise :class:`WeightsPlanMismatch` when the weights record the airway tree they were
+    trained on and it is not ``plan``'s (:func:`~app.pipeline.amapt.tree_match.match_tree`):
+    their airway ids would name other airways, and the robot would be steered toward the
+    wrong ones. Weights that record no tree pass."""
+    from app.pipeline.amapt.model import read_model_tree
+    from app.pipeline.amapt.tree_match import match_tree
+
+    trained = read_model_tree(model_path)
+    why = None if trained is None else match_tree(trained, plan.tree)
+    if why is not None:
+        raise WeightsPlanMismatch(
+            f"the AMAPT weights {Path(model_path).name} were trained on another airway tree "
+            f"({why}): their airway ids do not name this patient's airways. Train AMAPT for "
+            "this plan (spreg dataset, spreg train, or the page's Model step), or use the "
+            "oracle in simulation")
 
 
 def _centerline_arrays(tree: AirwayTree) -> tuple[NDArray, NDArray, NDArray]:

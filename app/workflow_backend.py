@@ -187,7 +187,9 @@ class SimBackend:
             return (f"{missing}the simulator's oracle perceiver drives: it reads the simulated "
                     "anatomy's true geometry instead of the image (an upper bound, simulation "
                     "only).")
-        return f"AMAPT network with the shipped weights ({self.weights.name})."
+        return (f"AMAPT network with the shipped weights ({self.weights.name}), trained on the "
+                "demo phantom's plan: for any other plan they are refused, because their airway "
+                f"ids name that plan's airways; choose {TRAIN_KIND} there.")
 
     def prepare_model(self, kind: str, plan: Plan, progress: Progress, *,
                       train_minutes: float | None = None) -> Any:

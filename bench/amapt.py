@@ -32,6 +32,10 @@ each model once per number of quarter-turned views per frame
 turns run as one batch, the answers turned back and averaged); the frames per second are
 then those of the whole batch.
 
+``--breakdown`` adds where the first model's errors are (with its last ``--roll-views``
+count): per airway the positives, true and false positives and false negatives of isVis
+and subVis, and isVis recall by the true reference point's distance.
+
 ``--turn-fraction F`` makes that share of the held-out poses turn poses (near a bifurcation,
 looking part of the way into a child, as while the robot turns into it); the default 0 keeps
 the benchmark's poses, the same as every earlier run.
@@ -178,9 +182,11 @@ def domain_gap(model: Path, n: int, seed: int, plan_dir: Path,
     return [{"variant": name, **evaluate(model, make())} for name, make in ways.items()]
 
 
-def evaluate(model_path: Path, data: dict, roll_views: int = 1) -> dict:
+def evaluate(model_path: Path, data: dict, roll_views: int = 1,
+             predictions: dict | None = None) -> dict:
     """Metrics and inference speed of one model on the held-out frames, each frame run as
-    ``roll_views`` quarter-turned views (the predictor's test-time augmentation)."""
+    ``roll_views`` quarter-turned views (the predictor's test-time augmentation); the
+    probabilities go into ``predictions`` (``p_vis``, ``p_sub``) when it is given."""
     pred = AmaptPredictor(model_path, num_threads=None, roll_views=roll_views)
     n = len(data["images"])
     p_vis, p_sub, pos, direc, times = [], [], [], [], []
@@ -200,11 +206,56 @@ def evaluate(model_path: Path, data: dict, roll_views: int = 1) -> dict:
                          f"{labels['is_vis'].shape[1]}")
     m = perception_metrics(np.stack(p_vis), np.stack(p_sub), np.stack(pos), np.stack(direc),
                            labels, data["airways"])
+    if predictions is not None:
+        predictions.update(p_vis=np.stack(p_vis), p_sub=np.stack(p_sub))
     cfg = pred.model.config
     return {"model": str(model_path), "backbone": cfg.backbone,
             "input_px": list(cfg.image_size), "roll_views": roll_views, **m.report(),
             "inference_ms_median": 1e3 * float(np.median(times)),
             "inference_fps": 1.0 / float(np.median(times))}
+
+
+#: Bands of the true reference point's distance from the camera for the breakdown, mm.
+DISTANCE_BANDS_MM = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0)
+
+
+def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dict[int, str],
+                    threshold: float = 0.5) -> dict:
+    """Where one model's isVis and subVis errors are: per evaluated airway the positives,
+    true positives, false positives and false negatives, and isVis recall per band of the true
+    reference point's distance (an airway seen only up to a few mm ahead: the camera near the
+    end of the airway it is in, or a side branch's mouth)."""
+    cols = np.nonzero(data["airways"])[0]
+    dist = np.linalg.norm(data["position_mm"], axis=-1)
+    per_airway = []
+    for a in cols:
+        row: dict = {"id": int(a), "name": names.get(int(a), f"#{a}")}
+        for key, p in (("is_vis", p_vis), ("sub_vis", p_sub)):
+            t, y = data[key][:, a].astype(bool), p[:, a] >= threshold
+            row[key] = {"positives": int(t.sum()), "tp": int((t & y).sum()),
+                        "fp": int((~t & y).sum()), "fn": int((t & ~y).sum())}
+        per_airway.append(row)
+    t = data["is_vis"][:, cols].astype(bool)
+    y = p_vis[:, cols] >= threshold
+    d = dist[:, cols]
+    bands = []
+    for lo, hi in zip(DISTANCE_BANDS_MM[:-1], DISTANCE_BANDS_MM[1:], strict=True):
+        s = t & (d >= lo) & (d < hi)
+        bands.append({"from_mm": lo, "to_mm": hi, "positives": int(s.sum()),
+                      "recall": float((y & s).sum() / s.sum()) if s.any() else float("nan")})
+    return {"per_airway": per_airway, "is_vis_recall_by_distance": bands}
+
+
+def print_breakdown(b: dict) -> None:
+    print("errors of the first model (its last roll-view count):")
+    print("  airway           isVis pos   tp   fp   fn | subVis pos   tp   fp   fn")
+    for r in b["per_airway"]:
+        v, s = r["is_vis"], r["sub_vis"]
+        print(f"  {r['id']:>3} {r['name']:<12} {v['positives']:>5} {v['tp']:>4} {v['fp']:>4} "
+              f"{v['fn']:>4} | {s['positives']:>10} {s['tp']:>4} {s['fp']:>4} {s['fn']:>4}")
+    print("  isVis recall by the true reference point's distance: " + ", ".join(
+        f"{b_['from_mm']:g}-{b_['to_mm']:g} mm {b_['recall']:.2f} ({b_['positives']})"
+        for b_ in b["is_vis_recall_by_distance"]))
 
 
 def train_both(work: Path, frames: int, size: int, budget_min: float, lr: float,
@@ -264,6 +315,9 @@ def main() -> None:
                     default=[1, SurveyConfig.roll_views], metavar="V",
                     help="score each model with each of these numbers of quarter-turned views "
                          "per frame (1, 2, 4; default 1 and the workstation's 4)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also print where the first model's errors are: per airway, and "
+                         "isVis recall by the true reference point's distance")
     ap.add_argument("--train", action="store_true", help="make both models first")
     ap.add_argument("--work", type=Path, default=cache_root() / "amapt_bench",
                     help="folder for --train's data set and models")
@@ -297,14 +351,22 @@ def main() -> None:
     print(f"{args.n} held-out simulated-camera frames in {time.perf_counter() - t0:.0f} s; "
           f"{int(data['is_vis'][:, data['airways']].sum())} visible (frame, airway) pairs of "
           f"generations 0-3")
-    rows = [{"variant": name, **evaluate(Path(path), data, views)}
-            for name, path in models.items() for views in args.roll_views]
+    first_pred: dict = {}
+    rows = [{"variant": name, **evaluate(Path(path), data, views,
+                                         first_pred if k == 0 else None)}
+            for k, (name, path) in enumerate(models.items()) for views in args.roll_views]
     print(f"CPU: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (fps is this "
           "machine's, shared)")
     print(" ".join(f"{h:>{len(fmt.format(rows[0][c]))}}" for h, (c, fmt) in
                    zip(HEADERS, COLUMNS, strict=True)))
     for r in rows:
         print(" ".join(fmt.format(r[c]) for c, fmt in COLUMNS))
+    breakdown = None
+    if args.breakdown:
+        truth_tree = tree or _phantom()[0].tree
+        names = {b.id: b.label for b in truth_tree.branches}
+        breakdown = error_breakdown(first_pred["p_vis"], first_pred["p_sub"], data, names)
+        print_breakdown(breakdown)
     gap = []
     if args.gap is not None:
         gap = domain_gap(Path(models.get("kl") or next(iter(models.values()))), args.n,
@@ -321,7 +383,7 @@ def main() -> None:
               "acceptance": {"is_vis_f1": 0.90, "sub_vis_f1": 0.85,
                              "position_error_median_mm": 3.0,
                              "orientation_error_median_deg": 10.0, "inference_fps": 15.0},
-              "rows": rows, "domain_gap": gap}
+              "rows": rows, "domain_gap": gap, "breakdown": breakdown}
     (OUT / "amapt.json").write_text(json.dumps(report, indent=1))
     print(f"wrote {OUT / 'amapt.json'}")
 

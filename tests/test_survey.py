@@ -117,3 +117,17 @@ def test_the_amapt_perceiver_averages_four_roll_views_unless_told(small_plan, tm
     assert alone.forward(frame).position_mm.shape[0] == 1
     with pytest.raises(FileNotFoundError, match="--model"):
         make_perceiver("amapt", plan, model_path=tmp_path / "missing.pt")
+
+
+def test_amapt_weights_of_another_airway_tree_are_refused(small_plan, tmp_path):
+    from app.pipeline.amapt.model import AmaptModel, save_model
+    from app.pipeline.amapt.tree_match import tree_signature
+    from app.survey import WeightsPlanMismatch, make_perceiver
+
+    plan = load_plan(small_plan)
+    net = AmaptModel("resnet18", max_airways=8, d_model=16, image_size=(64, 64), head_hidden=8)
+    own = save_model(net, tmp_path / "own.pt", trained_on=tree_signature(plan.tree))
+    other = save_model(net, tmp_path / "other.pt", trained_on={"tree_sha256": "0" * 64})
+    assert make_perceiver("amapt", plan, model_path=own, roll_views=1).airways == 8  # the heads
+    with pytest.raises(WeightsPlanMismatch, match="another airway tree"):
+        make_perceiver("amapt", plan, model_path=other)

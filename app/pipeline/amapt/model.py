@@ -40,6 +40,7 @@ from numpy.typing import ArrayLike
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 - the usual alias
 
+from app.pipeline.amapt.tree_match import validate_signature
 from app.pipeline.atomic import write_bytes_atomic
 
 __all__ = [
@@ -48,9 +49,11 @@ __all__ = [
     "AmaptModel",
     "AmaptOutput",
     "ModelFileError",
+    "average_models",
     "load_model",
     "preprocess",
     "read_model_config",
+    "read_model_tree",
     "save_model",
     "token_grid",
 ]
@@ -242,13 +245,16 @@ def preprocess(images: ArrayLike, *, device: torch.device | str | None = None) -
 
 # --------------------------------------------------------------------------- files
 
-def save_model(model: AmaptModel, path: str | os.PathLike, *, half: bool = False) -> Path:
+def save_model(model: AmaptModel, path: str | os.PathLike, *, half: bool = False,
+               trained_on: dict | None = None) -> Path:
     """Write the model's config (JSON) and weights (``state_dict``) to one file, atomically.
 
     ``half`` stores floating-point tensors as float16 (about half the size; :func:`load_model`
-    restores float32). The file is a ``torch.save`` dictionary that :func:`torch.load` reads with
-    ``weights_only=True``: ``format``, ``version``, ``config`` (the JSON text), ``dtype``,
-    ``state_dict``.
+    restores float32). ``trained_on`` records the airway tree the network was trained on (a
+    :func:`~app.pipeline.amapt.tree_match.tree_signature`): its airway ids name that tree's
+    airways only (:func:`read_model_tree`). The file is a ``torch.save`` dictionary that
+    :func:`torch.load` reads with ``weights_only=True``: ``format``, ``version``, ``config``
+    (the JSON text), ``dtype``, ``state_dict`` and, when known, ``trained_on`` (JSON text).
     """
     state = {}
     for name, t in model.state_dict().items():
@@ -256,6 +262,8 @@ def save_model(model: AmaptModel, path: str | os.PathLike, *, half: bool = False
         state[name] = t.half() if half and t.is_floating_point() else t.clone()
     payload = {"format": _FORMAT, "version": _VERSION, "config": model.config.to_json(),
                "dtype": "float16" if half else "float32", "state_dict": state}
+    if trained_on is not None:
+        payload["trained_on"] = json.dumps(validate_signature(trained_on))
     buf = io.BytesIO()
     torch.save(payload, buf)
     return write_bytes_atomic(path, buf.getvalue())
@@ -285,6 +293,52 @@ def read_model_config(path: str | os.PathLike) -> AmaptConfig:
         return AmaptConfig.from_json(payload["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{p}: bad field 'config': {exc}") from None
+
+
+def average_models(paths: list[str | os.PathLike], weights: list[float] | None = None
+                   ) -> tuple[AmaptModel, dict | None]:
+    """The weight average of saved models (a "model soup"): fine-tunes of one start, on other
+    data or with other options, average into one network that is usually better than each
+    (Wortsman et al., 2022); networks trained apart from different starts do not.
+
+    All files must have the same config and training tree. ``weights`` (default equal) are
+    normalised. Integer buffers (BatchNorm's batch counts) come from the first file. Returns
+    the model (float32, eval mode) and the common ``trained_on`` signature (or None).
+    """
+    if len(paths) < 2:
+        raise ValueError("averaging needs at least two model files")
+    w = np.full(len(paths), 1.0) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (len(paths),) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise ValueError(f"weights must be {len(paths)} non-negative numbers, not all zero")
+    w = w / w.sum()
+    configs = [read_model_config(p) for p in paths]
+    trees = [read_model_tree(p) for p in paths]
+    for p, c, t in zip(paths[1:], configs[1:], trees[1:], strict=True):
+        if c != configs[0]:
+            raise ModelFileError(f"{p}: another network ({c}) than {paths[0]} ({configs[0]})")
+        if t != trees[0]:
+            raise ModelFileError(f"{p}: trained on another airway tree than {paths[0]}")
+    models = [load_model(p) for p in paths]
+    states = [m.state_dict() for m in models]
+    avg = {}
+    for name, t in states[0].items():
+        avg[name] = (sum(float(wi) * st[name] for wi, st in zip(w, states, strict=True))
+                     if t.is_floating_point() else t)
+    models[0].load_state_dict(avg)
+    return models[0].eval(), trees[0]
+
+
+def read_model_tree(path: str | os.PathLike) -> dict | None:
+    """The signature (:func:`~app.pipeline.amapt.tree_match.tree_signature`) of the airway tree
+    a model file was trained on, or None when the file does not say (older files)."""
+    p, payload = _read_payload(path)
+    text = payload.get("trained_on")
+    if text is None:
+        return None
+    try:
+        return validate_signature(json.loads(text))
+    except (TypeError, ValueError) as exc:
+        raise ModelFileError(f"{p}: bad field 'trained_on': {exc}") from None
 
 
 def load_model(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> AmaptModel:

@@ -9,7 +9,8 @@
   every epoch and when the run stops; ``resume=True`` continues from it, batch for batch as
   an uninterrupted run;
 - ``model.pt``: the weights (:func:`~app.pipeline.amapt.model.save_model`) after the last
-  epoch, or when the time budget runs out;
+  epoch, or when the time budget runs out, with the signature of the data set's airway tree
+  (:mod:`~app.pipeline.amapt.tree_match`);
 - ``history.json``: per epoch, the mean training loss terms and the validation metrics.
 
 Data. Frames are split by frame into training and validation (``val_fraction``, a seeded
@@ -74,6 +75,7 @@ from app.pipeline.amapt.model import (
     save_model,
     token_grid,
 )
+from app.pipeline.amapt.tree_match import tree_signature
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 
 __all__ = [
@@ -354,6 +356,19 @@ def _dataset_id(dataset: AmaptDataset) -> dict:
             "shards": [s["sha256"] for s in m.get("shards", [])]}
 
 
+def _trained_on(dataset: AmaptDataset, tree: AirwayTree | None) -> dict | None:
+    """The signature of the data set's airway tree for the model file: the whole signature
+    when ``tree`` is that tree, its SHA-256 alone otherwise, None for a manifest without it."""
+    sha = dataset.manifest.get("plan", {}).get("tree_sha256")
+    if not isinstance(sha, str):
+        return None
+    if tree is not None:
+        sig = tree_signature(tree)
+        if sig["tree_sha256"] == sha:
+            return sig
+    return {"tree_sha256": sha}
+
+
 def _save_checkpoint(path: Path, model: AmaptModel, opt: torch.optim.Optimizer,
                      config: TrainConfig, dataset: AmaptDataset, epoch: int, batch: int,
                      step: int, history: list[dict], partial: dict) -> None:
@@ -569,7 +584,7 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
                               indent=1)
     model_path = out / MODEL
     if env.main:
-        save_model(model, model_path, half=config.half)
+        save_model(model, model_path, half=config.half, trained_on=_trained_on(dataset, tree))
     if env.active:
         dist.barrier()
     return TrainResult(model_path, ckpt_path, tuple(history), step, epoch, stopped,

@@ -13,10 +13,12 @@ from app.pipeline.amapt.model import (
     AmaptConfig,
     AmaptModel,
     ModelFileError,
+    average_models,
     load_model,
     positional_encoding_2d,
     preprocess,
     read_model_config,
+    read_model_tree,
     save_model,
     token_grid,
 )
@@ -119,6 +121,48 @@ def test_save_load_round_trip_full_and_half(tmp_path):
         torch.testing.assert_close(out.attention, ref.attention, atol=tol or 1e-7, rtol=tol)
         torch.testing.assert_close(out.position_mm, ref.position_mm, atol=tol * 20 or 1e-6,
                                    rtol=tol)
+
+
+def test_model_file_records_the_airway_tree_it_was_trained_on(tmp_path):
+    model = _tiny()
+    sig = {"tree_sha256": "ab" * 32, "parents": [None, 0], "ends_mm": [[0.0] * 6, [1.0] * 6]}
+    assert read_model_tree(save_model(model, tmp_path / "plain.pt")) is None  # older files
+    assert read_model_tree(save_model(model, tmp_path / "tree.pt", trained_on=sig)) == sig
+    assert read_model_config(tmp_path / "tree.pt") == model.config  # still an ordinary file
+    bad = torch.load(tmp_path / "tree.pt", weights_only=True)
+    bad["trained_on"] = '{"tree_sha256": "not a digest"}'
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(ModelFileError, match="trained_on"):
+        read_model_tree(tmp_path / "bad.pt")
+
+
+def test_average_of_fine_tunes_is_the_mean_of_their_weights(tmp_path):
+    from app.cli import main
+
+    sig = {"tree_sha256": "cd" * 32}
+    a, b = _tiny(), _tiny()
+    with torch.no_grad():  # b: another fine-tune of the same start
+        for p in b.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    pa = save_model(a, tmp_path / "a.pt", trained_on=sig)
+    pb = save_model(b, tmp_path / "b.pt", trained_on=sig)
+    avg, tree = average_models([pa, pb], [3, 1])
+    assert tree == sig
+    for name, t in avg.state_dict().items():
+        if t.is_floating_point():
+            want = 0.75 * a.state_dict()[name] + 0.25 * b.state_dict()[name]
+            torch.testing.assert_close(t, want)
+    assert not torch.equal(next(avg.parameters()), next(a.parameters()))  # neither input
+    assert main(["average", str(pa), str(pb), "--out", str(tmp_path / "ab.pt")]) == 0
+    assert read_model_tree(tmp_path / "ab.pt") == sig
+    other = save_model(b, tmp_path / "other.pt", trained_on={"tree_sha256": "ef" * 32})
+    with pytest.raises(ModelFileError, match="another airway tree"):
+        average_models([pa, other])
+    wide = save_model(_tiny(max_airways=9), tmp_path / "wide.pt", trained_on=sig)
+    with pytest.raises(ModelFileError, match="another network"):
+        average_models([pa, wide])
+    with pytest.raises(ValueError, match="at least two"):
+        average_models([pa])
 
 
 def test_load_refuses_bad_files(tmp_path):

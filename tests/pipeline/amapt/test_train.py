@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from app.pipeline.amapt.dataset import AppearanceConfig, DatasetConfig, generate_dataset
-from app.pipeline.amapt.model import load_model
+from app.pipeline.amapt.model import load_model, read_model_tree
 from app.pipeline.amapt.train import (
     CheckpointError,
     TrainConfig,
@@ -24,6 +24,7 @@ from app.pipeline.amapt.train import (
     synthetic_attention,
     train,
 )
+from app.pipeline.amapt.tree_match import tree_signature
 from app.pipeline.render import CameraModel
 from tests.pipeline.amapt.test_dataset import _scene
 
@@ -62,6 +63,8 @@ def test_the_loss_falls_and_the_files_are_written(tiny, tmp_path):
     assert len(hist["epochs"]) == 6 and hist["config"]["lr"] == 1e-3
     model = load_model(res.model_path)
     assert model.config.image_size == (64, 64) and model.config.max_airways == 300
+    assert read_model_tree(res.model_path) == tree_signature(scene.tree)  # whose ids these are
+    assert read_model_tree(res.model_path)["tree_sha256"] == ds.manifest["plan"]["tree_sha256"]
     with pytest.raises(FileExistsError, match="resume"):
         train(TrainConfig(epochs=6, **TINY), ds, tmp_path / "m")
 
