@@ -31,7 +31,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_WEIGHTS",
-    "PROGRESS_WEIGHTS",
     "AutopilotLike",
     "Backend",
     "DeviceSet",
@@ -39,10 +38,8 @@ __all__ = [
     "SimBackend",
 ]
 
-#: The shipped AMAPT weights (absent until a trained model is committed).
+#: The shipped AMAPT weights (trained on the default phantom; see the README).
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "data" / "amapt_default.pt"
-#: The last partial training run's weights: too weak to drive, a better start than random.
-PROGRESS_WEIGHTS = DEFAULT_WEIGHTS.with_name("amapt_progress.pt")
 
 Progress = Callable[[float, str], None]
 
@@ -116,20 +113,17 @@ class SimBackend:
     The model choice :data:`TRAIN_KIND` trains AMAPT for the loaded patient
     (:func:`app.pipeline.amapt.patient.train_for_patient`, settings ``training``) into a new
     folder under ``models_root``, starting from the shipped weights when they are of the same
-    network, else from ``progress_weights`` (a partial run's) when those are
-    (:meth:`start_weights`).
+    network, else from random weights (:meth:`start_weights`).
     """
 
     name = "simulator"
 
     def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 25.0,
                  camera_px: int = 160, models_root: Path | None = None,
-                 training: PatientTrainingConfig | None = None,
-                 progress_weights: Path | None = PROGRESS_WEIGHTS) -> None:
+                 training: PatientTrainingConfig | None = None) -> None:
         # 160 px: the predictor's input; 25 Hz keeps the live views above 15 frames/s on a
         # 2-core machine that also runs the browser (224 px at 20 Hz fell behind real time)
         self.weights = Path(weights)
-        self.progress_weights = Path(progress_weights) if progress_weights is not None else None
         self.camera_rate_hz = float(camera_rate_hz)
         self.camera_px = int(camera_px)
         self.models_root = Path(models_root) if models_root is not None else (
@@ -139,8 +133,7 @@ class SimBackend:
 
     def start_weights(self, cfg: PatientTrainingConfig) -> str | None:
         """The weights a patient training starts from: ``cfg.init_weights`` when set, else the
-        shipped weights, else the partial run's, the first of the network ``cfg`` trains
-        (None: random weights)."""
+        shipped weights when they are of the network ``cfg`` trains (None: random weights)."""
         if cfg.init_weights is not None:
             return cfg.init_weights
         from app.pipeline.amapt.dataset import MAX_AIRWAYS
@@ -149,15 +142,12 @@ class SimBackend:
         wanted = AmaptConfig(backbone="resnet18", max_airways=MAX_AIRWAYS,
                              d_model=cfg.d_model, image_size=(cfg.image_px, cfg.image_px),
                              head_hidden=cfg.head_hidden)
-        for path in (self.weights, self.progress_weights):
-            if path is None or not path.is_file():
-                continue
-            try:
-                if read_model_config(path) == wanted:
-                    return str(path)
-            except (OSError, ModelFileError):
-                continue
-        return None
+        if not self.weights.is_file():
+            return None
+        try:
+            return str(self.weights) if read_model_config(self.weights) == wanted else None
+        except (OSError, ModelFileError):
+            return None
 
     def model_choices(self) -> tuple[str, ...]:
         shipped = ("amapt",) if self.weights.is_file() else ()
@@ -173,8 +163,6 @@ class SimBackend:
                 start = "from random weights"
             elif init == str(self.weights):
                 start = "starting from the shipped weights"
-            elif self.progress_weights is not None and init == str(self.progress_weights):
-                start = f"starting from the partly trained weights {self.progress_weights.name}"
             else:
                 start = f"starting from {init}"
             return (f"Renders {t.n_frames} frames from this patient's plan and trains AMAPT on "

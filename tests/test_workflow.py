@@ -207,15 +207,10 @@ def test_patient_training_starts_from_shipped_weights_of_the_same_network(tmp_pa
     (tmp_path / "bad.pt").write_bytes(b"not a model")
     assert SimBackend(tmp_path / "bad.pt").start_weights(same) is None
     assert SimBackend(tmp_path / "absent.pt").start_weights(same) is None
-    no_weights = SimBackend(tmp_path / "absent.pt", progress_weights=None)
+    no_weights = SimBackend(tmp_path / "absent.pt")
     assert "from random weights" in no_weights.model_note(TRAIN_KIND)
-    # without shipped weights, a partial run's of the same network; never another network's
-    partial = save_model(AmaptModel("resnet18", 300, 16, (64, 64), 32), tmp_path / "p.pt")
-    fallback = SimBackend(tmp_path / "absent.pt", training=same, progress_weights=partial)
-    assert fallback.start_weights(same) == str(partial)
-    assert "partly trained weights p.pt" in fallback.model_note(TRAIN_KIND)
-    assert fallback.start_weights(replace(same, d_model=32)) is None
-    assert SimBackend(shipped, progress_weights=partial).start_weights(same) == str(shipped)
+    assert "from random weights" in SimBackend(shipped, training=replace(
+        same, d_model=32)).model_note(TRAIN_KIND)  # shipped weights of another network
 
 
 def test_actions_out_of_order_are_refused_with_a_hint(tmp_path, phantom_dir, fast_plan):
