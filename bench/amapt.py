@@ -40,6 +40,10 @@ and subVis, and isVis recall by the true reference point's distance.
 looking part of the way into a child, as while the robot turns into it); the default 0 keeps
 the benchmark's poses, the same as every earlier run.
 
+``--poses NPZ ...`` scores on given camera poses instead (``--n`` of them, evenly spaced): the
+views of closed-loop drives (``bench/drive_perception.py --poses-out``), where a survey is won
+or lost, rather than poses drawn along the centerline.
+
 Labels use the pinhole field of view; the simulated camera's barrel distortion shows a little
 more near the corners, so an airway seen only there counts as not visible.
 """
@@ -105,27 +109,32 @@ def held_out_poses(n: int, seed: int, tree, signed_distance,
 
 def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
                     appearance: CameraAppearance | None = None,
-                    poses: PoseConfig = MAIN_AIRWAYS) -> dict:
+                    poses: PoseConfig = MAIN_AIRWAYS, given: np.ndarray | None = None) -> dict:
     """``n`` simulated-camera frames at held-out poses and their labels.
 
     ``tree`` gives the airway ids to label with (a plan's tree: the ids a plan-trained model
     uses); default the phantom's true tree. The camera sees the true anatomy unless ``mesh``
     (vertices, faces) replaces it; ``appearance`` replaces the camera's default look. The
-    poses depend only on ``n``, ``seed``, ``tree`` and ``poses``.
+    poses depend only on ``n``, ``seed``, ``tree`` and ``poses``, unless ``given`` (N, 4, 4)
+    ``ct_T_cam`` replaces them (``n`` of them, evenly spaced, when there are more).
     """
     truth, true_mesh = _phantom()
     tree = tree or truth.tree
     tv, tf = np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces)
-    camera_poses = held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf), poses)
+    if given is None:
+        camera_poses = [p.ct_T_cam for p in
+                        held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf), poses)]
+    else:
+        camera_poses = list(given[np.linspace(0, len(given) - 1, min(n, len(given))).astype(int)])
     v, f = (tv, tf) if mesh is None else mesh
     sim = SimCameraCore(v, f, np.random.default_rng([seed, 1]), camera=SIM_CAMERA,
                         appearance=appearance)
     virtual = EndoscopeRenderer(v, f, camera=SIM_CAMERA)
     labeler = LabelMaker(tree, SIM_CAMERA)
     out: dict[str, list] = {k: [] for k in ("images", *LABEL_KEYS)}
-    for k, pose in enumerate(camera_poses):
-        out["images"].append(sim.render(pose.ct_T_cam, t_s=k / 30.0))
-        lab = labeler(pose.ct_T_cam, virtual.render(pose.ct_T_cam).depth_mm)
+    for k, ct_T_cam in enumerate(camera_poses):
+        out["images"].append(sim.render(ct_T_cam, t_s=k / 30.0))
+        lab = labeler(ct_T_cam, virtual.render(ct_T_cam).depth_mm)
         for key in LABEL_KEYS:
             out[key].append(getattr(lab, key))
     return _with_eval_airways({k: np.stack(a) for k, a in out.items()}, tree,
@@ -311,6 +320,10 @@ def main() -> None:
     ap.add_argument("--turn-fraction", type=float, default=0.0, metavar="F",
                     help="share of held-out poses near a bifurcation looking part of the way "
                          "into a child (default 0: the benchmark's poses, along the centerline)")
+    ap.add_argument("--poses", type=Path, nargs="+", metavar="NPZ",
+                    help="score on these camera poses instead (e.g. bench/drive_perception.py "
+                         "--poses-out files: the views of closed-loop drives; --n of them, "
+                         "evenly spaced) on the phantom's true anatomy")
     ap.add_argument("--roll-views", type=int, nargs="+", choices=(1, 2, 4),
                     default=[1, SurveyConfig.roll_views], metavar="V",
                     help="score each model with each of these numbers of quarter-turned views "
@@ -347,8 +360,14 @@ def main() -> None:
         poses = dataclasses.replace(MAIN_AIRWAYS, turn_fraction=args.turn_fraction)
     except ValueError as e:
         raise SystemExit(f"--turn-fraction: {e}") from None
-    data = held_out_frames(args.n, args.seed, tree, poses=poses)
-    print(f"{args.n} held-out simulated-camera frames in {time.perf_counter() - t0:.0f} s; "
+    given = None
+    if args.poses:
+        from app.pipeline.amapt.given_poses import load_poses
+
+        given = load_poses(*args.poses)[0]
+    data = held_out_frames(args.n, args.seed, tree, poses=poses, given=given)
+    print(f"{len(data['images'])} held-out simulated-camera frames in "
+          f"{time.perf_counter() - t0:.0f} s; "
           f"{int(data['is_vis'][:, data['airways']].sum())} visible (frame, airway) pairs of "
           f"generations 0-3")
     first_pred: dict = {}
@@ -378,6 +397,7 @@ def main() -> None:
     report = {"held_out": {"n_frames": args.n, "seed": args.seed, "camera": "SimCameraCore "
                            "224 x 224 px, 60 deg", "poses": "inside generations 0-3",
                            "turn_fraction": args.turn_fraction,
+                           "given_poses": [str(p) for p in args.poses or []],
                            "airways": "generations 0-3"},
               "cpu": {"cores": os.cpu_count(), "load_average_1min": os.getloadavg()[0]},
               "acceptance": {"is_vis_f1": 0.90, "sub_vis_f1": 0.85,
