@@ -361,6 +361,8 @@ def main() -> None:
     except ValueError as e:
         raise SystemExit(f"--turn-fraction: {e}") from None
     given = None
+    if args.poses and args.gap is not None:
+        raise SystemExit("--gap draws its own held-out poses: it does not combine with --poses")
     if args.poses:
         from app.pipeline.amapt.given_poses import load_poses
 
@@ -394,8 +396,10 @@ def main() -> None:
         for r in gap:
             print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[2:6]))
     OUT.mkdir(exist_ok=True)
-    report = {"held_out": {"n_frames": args.n, "seed": args.seed, "camera": "SimCameraCore "
-                           "224 x 224 px, 60 deg", "poses": "inside generations 0-3",
+    report = {"held_out": {"n_frames": len(data["images"]), "seed": args.seed,
+                           "camera": "SimCameraCore 224 x 224 px, 60 deg",
+                           "poses": ("given (--poses)" if args.poses
+                                     else "inside generations 0-3"),
                            "turn_fraction": args.turn_fraction,
                            "given_poses": [str(p) for p in args.poses or []],
                            "airways": "generations 0-3"},
