@@ -52,6 +52,13 @@ class TubeConfig:
         Factor on each branch's radii (one draw per branch). A distance-transform radius, the
         largest sphere inside the segmented voxels, falls short of the wall by up to half a
         voxel, so the range reaches above 1 more than below.
+    wall_offset_mm : (float, float)
+        Added to every radius of a copy (one draw per copy, after the factor). A lumen
+        segmented by a threshold well below the air-wall midpoint (the planner keeps the
+        deepest one that does not leak) ends inside the partial-volume voxels of the wall, so
+        the whole segmented tree is narrower than the airways by a fraction of a voxel; on
+        the default phantom's plan (0.8 x 0.8 x 1 mm voxels) by 0.2-0.6 mm. Every copy drawn at or
+        below the plan's radii would teach the network a narrower lumen than the patient's.
     step_mm : (float, float)
         The marching-cubes grid step.
     """
@@ -60,6 +67,7 @@ class TubeConfig:
     spacing_mm: tuple[float, float] = (0.75, 2.5)
     radius_smoothing_mm: tuple[float, float] = (2.0, 8.0)
     radius_factor: tuple[float, float] = (0.95, 1.15)
+    wall_offset_mm: tuple[float, float] = (0.0, 0.6)
     step_mm: tuple[float, float] = (0.5, 0.8)
 
     def __post_init__(self) -> None:
@@ -69,15 +77,19 @@ class TubeConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be 0 < low <= high, got {(lo, hi)}")
+        lo, hi = self.wall_offset_mm
+        if not 0 <= lo <= hi:
+            raise ValueError(f"wall_offset_mm must be 0 <= low <= high, got {(lo, hi)}")
 
 
 def tree_cones(tree: AirwayTree, *, spacing_mm: float = 1.0, smoothing_mm: float = 0.0,
-               radius_factors: np.ndarray | None = None) -> tuple[RoundCone, ...]:
+               radius_factors: np.ndarray | None = None,
+               radius_offset_mm: float = 0.0) -> tuple[RoundCone, ...]:
     """Round cones along every branch of ``tree``, between centerline points about
     ``spacing_mm`` apart (each branch's first and last point kept, so a child starts where its
     parent ends). The radii are median-filtered over 5 points, smoothed by a Gaussian of
-    ``smoothing_mm`` along the branch (0: not) and multiplied by ``radius_factors[branch
-    index]`` (default 1)."""
+    ``smoothing_mm`` along the branch (0: not), multiplied by ``radius_factors[branch
+    index]`` (default 1) and widened by ``radius_offset_mm``."""
     if spacing_mm <= 0:
         raise ValueError(f"spacing_mm must be > 0, got {spacing_mm}")
     cones: list[RoundCone] = []
@@ -93,7 +105,7 @@ def tree_cones(tree: AirwayTree, *, spacing_mm: float = 1.0, smoothing_mm: float
             sigma_points = smoothing_mm / (arc[-1] / (len(radii) - 1))
             radii = gaussian_filter1d(radii, sigma_points, mode="nearest")
         factor = 1.0 if radius_factors is None else float(radius_factors[k])
-        radii = np.maximum(radii * factor, MIN_RADIUS_MM)
+        radii = np.maximum(radii * factor + radius_offset_mm, MIN_RADIUS_MM)
         n = max(int(round(arc[-1] / spacing_mm)), 1)
         keep = np.searchsorted(arc, np.linspace(0.0, arc[-1], n + 1)).clip(0, len(pts) - 1)
         keep = np.unique(np.concatenate([[0], keep, [len(pts) - 1]]))
@@ -114,6 +126,7 @@ def draw_tube_mesh(rng: np.random.Generator, tree: AirwayTree, config: TubeConfi
     smoothing = float(rng.uniform(*config.radius_smoothing_mm))
     factors = rng.uniform(*config.radius_factor, size=len(tree.branches))
     step = float(rng.uniform(*config.step_mm))
+    offset = float(rng.uniform(*config.wall_offset_mm))
     cones = tree_cones(tree, spacing_mm=spacing, smoothing_mm=smoothing,
-                       radius_factors=factors)
+                       radius_factors=factors, radius_offset_mm=offset)
     return cones_mesh(cones, step)

@@ -83,6 +83,28 @@ def test_tube_radii_are_filtered_smoothed_and_scaled_per_branch():
         tree_cones(tree, spacing_mm=0.0)
 
 
+def test_a_wall_offset_widens_every_tube_after_its_factor():
+    """The offset is added to every radius after the branch's factor (a segmentation short of
+    the wall by a fraction of a voxel everywhere), and a copy draws one offset for all its
+    branches: a tube model drawn with an offset of 0.5 mm has its axis 0.5 mm deeper inside."""
+    tree = _y_tree()
+    wide = tree_cones(tree, spacing_mm=2.0, radius_factors=np.array([1.0, 1.2, 0.5]),
+                      radius_offset_mm=0.5)
+    ends = {round(c.b[0], 6): c.r_b for c in wide if abs(c.b[2] - 47.320508) < 1e-3}
+    assert sorted(ends.values()) == pytest.approx([3.0 * 0.5 + 0.5, 3.0 * 1.2 + 0.5])
+    base = dict(radius_factor=(1.0, 1.0), spacing_mm=(1.0, 1.0), radius_smoothing_mm=(2.0, 2.0),
+                step_mm=(0.4, 0.4))
+    axis = np.concatenate([br.points[8:-8] for br in tree.branches])
+    depth = {}
+    for off in (0.0, 0.5):
+        m = draw_tube_mesh(np.random.default_rng(3), tree,
+                           TubeConfig(wall_offset_mm=(off, off), **base))
+        depth[off] = -mesh_signed_distance(m.vertices, m.faces)(axis)
+    np.testing.assert_allclose(depth[0.5] - depth[0.0], 0.5, atol=0.1)
+    with pytest.raises(ValueError, match="wall_offset_mm"):
+        TubeConfig(wall_offset_mm=(-0.1, 0.5))
+
+
 def test_drawn_tube_models_differ_from_copy_to_copy_and_hold_the_tree():
     tree = _y_tree()
     cfg = TubeConfig()
