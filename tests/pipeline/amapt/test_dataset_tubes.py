@@ -85,8 +85,9 @@ def test_tube_radii_are_filtered_smoothed_and_scaled_per_branch():
 
 def test_a_wall_offset_widens_every_tube_after_its_factor():
     """The offset is added to every radius after the branch's factor (a segmentation short of
-    the wall by a fraction of a voxel everywhere), and a copy draws one offset for all its
-    branches: a tube model drawn with an offset of 0.5 mm has its axis 0.5 mm deeper inside."""
+    the wall by a fraction of a voxel everywhere), and a tube model drawn with an offset of
+    0.5 mm has its axis 0.5 mm deeper inside than the same draw without; a negative offset is
+    refused."""
     tree = _y_tree()
     wide = tree_cones(tree, spacing_mm=2.0, radius_factors=np.array([1.0, 1.2, 0.5]),
                       radius_offset_mm=0.5)
