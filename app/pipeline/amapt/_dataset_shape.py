@@ -18,6 +18,11 @@ The reshaped mesh is then smoothed by a random number of Taubin passes
 modes' bumps as they are) to a smooth wall: the patient's wall has its own relief, and a network
 that keys on the planned surface's voxel-scale relief (under the endoscope's light it shows as
 rings along the trachea) loses the airway where the real wall is smoother.
+
+Before any of that, a copy of the plan's mesh is pushed out along its normals by a random
+distance (``wall_offset_mm``; :func:`offset_surface`): the segmented lumen is narrower than the
+airway (see :class:`ShapeConfig`), and every copy at the segmentation's width would teach the
+network a lumen narrower than the patient's.
 """
 
 from __future__ import annotations
@@ -26,12 +31,15 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import trimesh
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.amapt._dataset_tubes import TubeConfig
 
-__all__ = ["ModeGroup", "ShapeConfig", "SmoothReshape", "draw_reshape", "reshape_tree"]
+__all__ = ["ModeGroup", "ShapeConfig", "SmoothReshape", "draw_reshape", "offset_surface",
+           "reshape_tree"]
 
 @dataclass(frozen=True)
 class ModeGroup:
@@ -79,6 +87,13 @@ class ShapeConfig:
     tubes : TubeConfig
         The share of the copies that start from a tube model of the plan's tree instead of its
         mesh, and how those are drawn (:mod:`._dataset_tubes`).
+    wall_offset_mm : (float, float)
+        Range (uniform) of the distance a copy of the plan's mesh is pushed out along its
+        normals before it is reshaped (one draw per copy; tube models have their own,
+        ``tubes.wall_offset_mm``). A lumen segmented by a threshold well below the air-wall
+        midpoint ends inside the wall's partial-volume voxels: on the default phantom's plan
+        (0.8 x 0.8 x 1 mm voxels) the mesh lies 0.25-0.6 mm inside the true wall in every
+        airway of generations 0-3.
     """
 
     enabled: bool = True
@@ -90,6 +105,7 @@ class ShapeConfig:
     smoothing_iterations: tuple[int, int] = (0, 300)
     smoothing_max_edge_mm: float = 2.0
     tubes: TubeConfig = field(default_factory=TubeConfig)
+    wall_offset_mm: tuple[float, float] = (0.0, 0.6)
 
     def __post_init__(self) -> None:
         if self.frames_per_shape < 1:
@@ -103,6 +119,9 @@ class ShapeConfig:
         if not 0 <= i_lo <= i_hi:
             raise ValueError("smoothing_iterations must be 0 <= low <= high, got "
                              f"{self.smoothing_iterations}")
+        o_lo, o_hi = self.wall_offset_mm
+        if not 0 <= o_lo <= o_hi:
+            raise ValueError(f"wall_offset_mm must be 0 <= low <= high, got {(o_lo, o_hi)}")
         if not self.smoothing_max_edge_mm > 0:
             raise ValueError("smoothing_max_edge_mm must be > 0, got "
                              f"{self.smoothing_max_edge_mm}")
@@ -191,3 +210,24 @@ def reshape_tree(tree: AirwayTree, f: SmoothReshape) -> AirwayTree:
         branches.append(replace(b, points=f(b.points), tangents=t,
                                 radii=np.asarray(b.radii) * f.radius_factor))
     return AirwayTree(tuple(branches))
+
+
+def offset_surface(vertices: NDArray, faces: NDArray, tree: AirwayTree,
+                   distance_mm: float) -> NDArray[np.float64]:
+    """The vertices of a lumen mesh moved ``distance_mm`` outward along their normals (same
+    faces; a negative distance moves them inward).
+
+    Which way is out comes from the winding, taken as a whole: the vertex normals
+    of a consistently wound mesh all point out or all in, and out is the way most of them point
+    away from their nearest centerline point (one decision for the mesh, so a vertex whose
+    nearest axis point lies in another airway, at a carina, still moves into the wall).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if distance_mm == 0 or not len(v):
+        return v.copy()
+    normals = trimesh.Trimesh(v, np.asarray(faces), process=False).vertex_normals
+    axis = np.concatenate([b.points for b in tree.branches])
+    _, nearest = cKDTree(axis).query(v)
+    away = np.einsum("ij,ij->i", normals, v - axis[nearest])
+    sign = 1.0 if np.median(away) >= 0 else -1.0
+    return v + (sign * distance_mm) * normals

@@ -84,7 +84,12 @@ from app.pipeline.amapt._dataset_geometry import (
     camera_pose,
     sample_pose,
 )
-from app.pipeline.amapt._dataset_shape import ShapeConfig, draw_reshape, reshape_tree
+from app.pipeline.amapt._dataset_shape import (
+    ShapeConfig,
+    draw_reshape,
+    offset_surface,
+    reshape_tree,
+)
 from app.pipeline.amapt._dataset_tubes import TubeConfig, draw_tube_mesh, tree_cones
 from app.pipeline.amapt.given_poses import GivenPoses, jitter_pose
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
@@ -239,15 +244,24 @@ class _SceneTools:
 
 
 def scene_base(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
-    """What reshaped copy ``key`` of the dataset with ``seed`` starts from: ``scene`` itself, or
-    (a share ``config.tubes.fraction`` of the copies) a tube model of its tree with the same
-    tree (see :mod:`._dataset_tubes`)."""
+    """What reshaped copy ``key`` of the dataset with ``seed`` starts from: a share
+    ``config.tubes.fraction`` of the copies a tube model of ``scene``'s tree with the same tree
+    (see :mod:`._dataset_tubes`), the others ``scene``'s own mesh pushed out along its normals
+    by a draw from ``config.wall_offset_mm`` (same faces and tree; ``scene`` itself when the
+    draw is 0 or reshaping is off)."""
     rng = np.random.default_rng([int(seed), int(key), 0x70BE])
-    if not config.enabled or rng.random() >= config.tubes.fraction:
+    if not config.enabled:
         return scene
-    mesh = draw_tube_mesh(rng, scene.tree, config.tubes)
-    return LumenScene(scene.tree, np.asarray(mesh.vertices), np.asarray(mesh.faces),
-                      scene.source)
+    if rng.random() < config.tubes.fraction:
+        mesh = draw_tube_mesh(rng, scene.tree, config.tubes)
+        return LumenScene(scene.tree, np.asarray(mesh.vertices), np.asarray(mesh.faces),
+                          scene.source)
+    offset = float(np.random.default_rng([int(seed), int(key), 0x0FF5]).uniform(
+        *config.wall_offset_mm))
+    if offset == 0:
+        return scene
+    return LumenScene(scene.tree, offset_surface(scene.vertices_ct, scene.faces, scene.tree,
+                                                 offset), scene.faces, scene.source)
 
 
 def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
@@ -312,7 +326,9 @@ class FrameGenerator:
         key = (int(seed), int(index) // shape.frames_per_shape)
         if key != self._shape_key:
             base = scene_base(self.scene, shape, *key)
-            face_ids = self._plan_tools.face_branch_ids if base is self.scene else None
+            # a copy of the plan's mesh keeps its faces, and with them their airway ids
+            face_ids = self._plan_tools.face_branch_ids if base.faces is self.scene.faces \
+                else None
             self._shape_tools = _SceneTools(reshaped_scene(base, shape, *key), self.config,
                                             face_ids)
             self._shape_key = key

@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
-from app.pipeline.amapt._dataset_shape import ModeGroup, draw_reshape
+from app.pipeline.amapt._dataset_shape import ModeGroup, draw_reshape, offset_surface
+from app.pipeline.amapt._dataset_tubes import TubeConfig
 from app.pipeline.amapt.dataset import (
     AppearanceConfig,
     DatasetConfig,
@@ -30,6 +31,7 @@ from app.pipeline.amapt.dataset import (
     open_dataset,
     reshaped_scene,
     sample_pose,
+    scene_base,
 )
 from app.pipeline.phantom import cones_mesh
 from app.pipeline.render import CameraModel, EndoscopeRenderer
@@ -484,6 +486,33 @@ def test_reshaped_scenes_smooth_the_wall_by_a_drawn_number_of_passes(bifurcation
     assert off_smooth < 0.75 * off_rough
     with pytest.raises(ValueError, match="smoothing_iterations"):
         ShapeConfig(smoothing_iterations=(5, 2))
+
+
+def test_copies_of_the_plans_mesh_are_pushed_out_along_their_normals(bifurcation):
+    """A copy of the plan's mesh starts pushed out by a drawn distance: every vertex lies that
+    far outside the plan's wall, the axis that much deeper inside, whichever way the faces are
+    wound; faces and tree are the plan's, and a zero range leaves the plan's scene itself."""
+    scene, _ = bifurcation
+    v, f, tree = scene.vertices_ct, scene.faces, scene.tree
+    wall = mesh_signed_distance(v, f)
+    axis = np.concatenate([b.points for b in tree.branches])
+    for faces in (f, f[:, ::-1]):
+        out = offset_surface(v, faces, tree, 0.5)
+        np.testing.assert_allclose(np.median(wall(out)), 0.5, atol=0.05)
+        assert np.percentile(wall(out), 5) > 0.4
+        deeper = wall(axis) - mesh_signed_distance(out, f)(axis)
+        np.testing.assert_allclose(np.median(deeper), 0.5, atol=0.05)
+    np.testing.assert_array_equal(offset_surface(v, f, tree, 0.0), v)
+    fixed = ShapeConfig(tubes=TubeConfig(fraction=0.0), wall_offset_mm=(0.5, 0.5))
+    base = scene_base(scene, fixed, 3, 0)
+    assert base.faces is f and base.tree is tree
+    np.testing.assert_allclose(base.vertices_ct, offset_surface(v, f, tree, 0.5))
+    assert scene_base(scene, replace(fixed, wall_offset_mm=(0.0, 0.0)), 3, 0) is scene
+    drawn = ShapeConfig(tubes=TubeConfig(fraction=0.0))  # the default range, one draw per copy
+    pushed = [np.median(wall(scene_base(scene, drawn, 3, k).vertices_ct)) for k in range(8)]
+    assert min(pushed) >= -0.05 and max(pushed) <= 0.65 and max(pushed) - min(pushed) > 0.1
+    with pytest.raises(ValueError, match="wall_offset_mm"):
+        ShapeConfig(wall_offset_mm=(0.5, 0.2))
 
 
 def test_a_coarse_mesh_is_not_smoothed_into_a_thinner_tube():

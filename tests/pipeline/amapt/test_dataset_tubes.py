@@ -132,10 +132,10 @@ def test_a_share_of_the_reshaped_copies_starts_from_a_tube_model():
     scene = LumenScene(tree, np.asarray(plan_mesh.vertices), np.asarray(plan_mesh.faces), "y")
     half = ShapeConfig()
     bases = [scene_base(scene, half, 3, k) for k in range(24)]
-    tubes = [b for b in bases if b is not scene]
+    tubes = [b for b in bases if b.faces is not scene.faces]
     assert 6 <= len(tubes) <= 18
     assert all(b.tree is tree and len(b.faces) != len(scene.faces) for b in tubes)
-    never = replace(half, tubes=TubeConfig(fraction=0.0))
+    never = replace(half, tubes=TubeConfig(fraction=0.0), wall_offset_mm=(0.0, 0.0))
     assert all(scene_base(scene, never, 3, k) is scene for k in range(24))
     assert scene_base(scene, ShapeConfig(enabled=False, tubes=TubeConfig(fraction=1.0)), 3, 0) \
         is scene
