@@ -152,7 +152,8 @@ class DatasetConfig:
     #: learns the airways' layout rather than one segmentation's exact shape and surface
     shape: ShapeConfig = field(default_factory=ShapeConfig)
     #: a share of the frames from given camera poses (e.g. those an AMAPT-driven survey took,
-    #: see :mod:`.given_poses`), rendered from the plan's own mesh; None: every pose sampled
+    #: see :mod:`.given_poses`), rendered from the plan's own mesh (pushed out by the middle of
+    #: ``shape.wall_offset_mm`` when reshaping is on); None: every pose sampled
     given_poses: GivenPoses | None = None
 
     def __post_init__(self) -> None:
@@ -306,6 +307,14 @@ class FrameGenerator:
             points = [(b.id, k, p) for b in scene.tree.branches for k, p in enumerate(b.points)]
             self._axis_ids = np.array([(i, k) for i, k, _ in points])
             self._axis_kd = cKDTree(np.array([p for _, _, p in points]))
+        self._given_tools = self._plan_tools
+        if self._given is not None and cfg.shape.enabled and max(cfg.shape.wall_offset_mm) > 0:
+            # rendered on the plan's mesh pushed out by the middle of the copies' range: the
+            # plan's own lumen is narrower than the airways the poses were driven in
+            wider = LumenScene(scene.tree, offset_surface(
+                scene.vertices_ct, scene.faces, scene.tree,
+                float(np.mean(cfg.shape.wall_offset_mm))), scene.faces, scene.source)
+            self._given_tools = _SceneTools(wider, cfg, self._plan_tools.face_branch_ids)
 
     def _usable_given_poses(self) -> NDArray[np.float64] | None:
         """The given cameras inside the plan's lumen (at least ``_GIVEN_CLEARANCE_MM`` from its
@@ -340,7 +349,7 @@ class FrameGenerator:
         tools = self._tools_for(seed, index)
         rng = np.random.default_rng([int(seed), int(index)])
         if self._given is not None and rng.random() < cfg.given_poses.fraction:
-            return self._render(self._plan_tools, self._given_pose(rng), rng)
+            return self._render(self._given_tools, self._given_pose(rng), rng)
         pose = sample_pose(tools.scene.tree, rng, cfg.poses, signed_distance=tools.sdf,
                            weights=tools.weights)
         return self._render(tools, pose, rng)

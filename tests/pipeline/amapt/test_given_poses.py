@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from app.pipeline.amapt._dataset_shape import offset_surface
+from app.pipeline.amapt._dataset_tubes import TubeConfig
 from app.pipeline.amapt.dataset import (
     AppearanceConfig,
     DatasetConfig,
     DatasetError,
     FrameGenerator,
+    LumenScene,
+    ShapeConfig,
     camera_pose,
     generate_dataset,
     open_dataset,
@@ -87,6 +92,24 @@ def test_a_share_of_frames_comes_from_the_given_poses_jittered(tube):
     # frame k depends on the seed and k alone
     again = FrameGenerator(tube, _cfg(given)).frame(3, 7)
     np.testing.assert_array_equal(again.pose.ct_T_cam, gen.frame(3, 7).pose.ct_T_cam)
+
+
+def test_given_poses_are_shown_on_the_plans_mesh_widened_by_the_middle_of_the_copies_range(tube):
+    """The drive's poses were taken in airways wider than the segmented lumen: their frames are
+    the frames of the plan's mesh pushed out by the middle of ``shape.wall_offset_mm``."""
+    given = GivenPoses(_poses()[:2], fraction=1.0)
+
+    def gen(scene, offsets):
+        shape = ShapeConfig(wall_offset_mm=offsets, tubes=TubeConfig(fraction=0.0))
+        return FrameGenerator(scene, replace(_cfg(given), shape=shape))
+
+    wider = LumenScene(tube.tree, offset_surface(tube.vertices_ct, tube.faces, tube.tree, 0.4),
+                       tube.faces)
+    for k in range(3):
+        shown = gen(tube, (0.2, 0.6)).frame(3, k)
+        assert shown.pose.given
+        np.testing.assert_array_equal(shown.image, gen(wider, (0.0, 0.0)).frame(3, k).image)
+        assert not np.array_equal(shown.image, gen(tube, (0.0, 0.0)).frame(3, k).image)
 
 
 def test_the_manifest_records_the_given_poses_and_refuses_a_resume_with_others(tube, tmp_path):
