@@ -276,7 +276,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
     tubes = TubeConfig() if args.tube_fraction is None else TubeConfig(fraction=args.tube_fraction)
     config = DatasetConfig(
-        shape=ShapeConfig(enabled=not args.no_reshape, tubes=tubes),
+        shape=ShapeConfig(enabled=not args.no_reshape, tubes=tubes,
+                          wall_offset_mm=tuple(args.mesh_offset)),
         camera=CameraModel(args.size, args.size, math.radians(args.fov)),
         frames_per_shard=args.shard_size,
         poses=dataclasses.replace(
@@ -677,6 +678,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tube-fraction", type=float, metavar="F",
                    help="share of the reshaped copies built on a tube model of the plan's tree "
                         "instead of its mesh (default 0.5, TubeConfig's; 0: the mesh only)")
+    p.add_argument("--mesh-offset", type=float, nargs=2, default=(0.0, 0.0),
+                   metavar=("LO", "HI"),
+                   help="push each reshaped copy of the plan's mesh out along its normals by a "
+                        "draw from LO-HI mm (default 0 0: off; 0 0.6 was tried, see the README)")
     p.add_argument("--poses", type=Path, nargs="+", metavar="NPZ",
                    help="camera pose files (e.g. from bench/drive_perception.py --poses-out: "
                         "the views an AMAPT-driven survey took) to draw a share of the frames "

@@ -19,10 +19,9 @@ modes' bumps as they are) to a smooth wall: the patient's wall has its own relie
 that keys on the planned surface's voxel-scale relief (under the endoscope's light it shows as
 rings along the trachea) loses the airway where the real wall is smoother.
 
-Before any of that, a copy of the plan's mesh is pushed out along its normals by a random
-distance (``wall_offset_mm``; :func:`offset_surface`): the segmented lumen is narrower than the
-airway (see :class:`ShapeConfig`), and every copy at the segmentation's width would teach the
-network a lumen narrower than the patient's.
+Before any of that, a copy of the plan's mesh can be pushed out along its normals by a random
+distance (``wall_offset_mm``, off by default; :func:`offset_surface`): the segmented lumen is
+narrower than the airway (see :class:`ShapeConfig`).
 """
 
 from __future__ import annotations
@@ -93,7 +92,8 @@ class ShapeConfig:
         ``tubes.wall_offset_mm``). A lumen segmented by a threshold well below the air-wall
         midpoint ends inside the wall's partial-volume voxels: on the default phantom's plan
         (0.8 x 0.8 x 1 mm voxels) the mesh lies 0.25-0.6 mm inside the true wall in every
-        airway of generations 0-3.
+        airway of generations 0-3. Off by default: with 0-0.6 mm, two fine-tunes scored lower
+        on the plan's mesh and no higher on the true anatomy (see the README).
     """
 
     enabled: bool = True
@@ -105,7 +105,7 @@ class ShapeConfig:
     smoothing_iterations: tuple[int, int] = (0, 300)
     smoothing_max_edge_mm: float = 2.0
     tubes: TubeConfig = field(default_factory=TubeConfig)
-    wall_offset_mm: tuple[float, float] = (0.0, 0.6)
+    wall_offset_mm: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.frames_per_shape < 1:

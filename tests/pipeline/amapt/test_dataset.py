@@ -508,7 +508,8 @@ def test_copies_of_the_plans_mesh_are_pushed_out_along_their_normals(bifurcation
     assert base.faces is f and base.tree is tree
     np.testing.assert_allclose(base.vertices_ct, offset_surface(v, f, tree, 0.5))
     assert scene_base(scene, replace(fixed, wall_offset_mm=(0.0, 0.0)), 3, 0) is scene
-    drawn = ShapeConfig(tubes=TubeConfig(fraction=0.0))  # the default range, one draw per copy
+    assert scene_base(scene, ShapeConfig(tubes=TubeConfig(fraction=0.0)), 3, 0) is scene  # off
+    drawn = ShapeConfig(tubes=TubeConfig(fraction=0.0), wall_offset_mm=(0.0, 0.6))  # per copy
     pushed = [np.median(wall(scene_base(scene, drawn, 3, k).vertices_ct)) for k in range(8)]
     assert min(pushed) >= -0.05 and max(pushed) <= 0.65 and max(pushed) - min(pushed) > 0.1
     with pytest.raises(ValueError, match="wall_offset_mm"):
