@@ -283,6 +283,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         poses=dataclasses.replace(
             PoseConfig(), retrograde_fraction=args.retrograde,
             **({} if args.deeper_weight is None else {"deeper_weight": args.deeper_weight}),
+            **({} if args.generation_weights is None
+               else {"generation_weights": tuple(args.generation_weights)}),
             **({} if args.turn_fraction is None else {"turn_fraction": args.turn_fraction})),
         appearance=AppearanceConfig(enabled=not args.no_augment),
         given_poses=_given_poses(args))
@@ -666,6 +668,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deeper-weight", type=float, metavar="W",
                    help="pose weight of a branch beyond generation 3 relative to a main one "
                         "(default 0.1, PoseConfig's; 0 keeps every pose in generations 0-3)")
+    p.add_argument("--generation-weights", type=float, nargs="+", metavar="W",
+                   help="pose weight of a branch of generation 0, 1, 2... (default 2 1 1 1, "
+                        "PoseConfig's; the generations after the last get --deeper-weight)")
     p.add_argument("--turn-fraction", type=float, metavar="F",
                    help="share of poses near a bifurcation looking part of the way into a "
                         "child, as while turning into it (default 0.25, PoseConfig's; 0: "

@@ -288,9 +288,12 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     only_main = tmp_path / "ds_main"
     assert main([*common[:3], str(only_main), *common[4:], "--n", "2",
                  "--deeper-weight", "0", "--tube-fraction", "0.25", "--turn-fraction", "0",
-                 "--mesh-offset", "0", "0.4"]) == 0
+                 "--mesh-offset", "0", "0.4", "--generation-weights", "1", "1", "1", "2"]) == 0
     generator = open_dataset(only_main).manifest["generator"]
     assert generator["poses"]["deeper_weight"] == 0.0
+    assert generator["poses"]["generation_weights"] == [1.0, 1.0, 1.0, 2.0]
+    assert ds.manifest["generator"]["poses"]["generation_weights"] == list(
+        PoseConfig().generation_weights)
     assert generator["poses"]["turn_fraction"] == 0.0
     assert ds.manifest["generator"]["poses"]["turn_fraction"] == PoseConfig().turn_fraction > 0
     assert generator["shape"]["tubes"]["fraction"] == 0.25
@@ -300,6 +303,9 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert main([*common[:3], str(tmp_path / "ds_off"), *common[4:], "--n", "2",
                  "--mesh-offset", "0.5", "0.1"]) == 2
     assert "wall_offset_mm" in capsys.readouterr().err
+    assert main([*common[:3], str(tmp_path / "ds_neg"), *common[4:], "--n", "2",
+                 "--generation-weights", "1", "-1"]) == 2
+    assert "generation weights" in capsys.readouterr().err
     # frames from given camera poses (a drive's): recorded in the manifest; a bad file refused
     from app.pipeline.amapt.dataset import camera_pose
     from app.pipeline.amapt.given_poses import save_poses
