@@ -122,10 +122,12 @@ def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
     tree = tree or truth.tree
     tv, tf = np.asarray(true_mesh.vertices), np.asarray(true_mesh.faces)
     if given is None:
-        camera_poses = [p.ct_T_cam for p in
-                        held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf), poses)]
+        drawn = held_out_poses(n, seed, tree, mesh_signed_distance(tv, tf), poses)
+        camera_poses = [p.ct_T_cam for p in drawn]
+        camera_branch = np.array([p.branch_id for p in drawn], dtype=np.int64)
     else:
         camera_poses = list(given[np.linspace(0, len(given) - 1, min(n, len(given))).astype(int)])
+        camera_branch = np.full(len(camera_poses), -1, dtype=np.int64)
     v, f = (tv, tf) if mesh is None else mesh
     sim = SimCameraCore(v, f, np.random.default_rng([seed, 1]), camera=SIM_CAMERA,
                         appearance=appearance)
@@ -137,8 +139,9 @@ def held_out_frames(n: int, seed: int, tree=None, *, mesh=None,
         lab = labeler(ct_T_cam, virtual.render(ct_T_cam).depth_mm)
         for key in LABEL_KEYS:
             out[key].append(getattr(lab, key))
-    return _with_eval_airways({k: np.stack(a) for k, a in out.items()}, tree,
-                              labeler.max_airways)
+    arrays = {k: np.stack(a) for k, a in out.items()}
+    arrays["camera_branch"] = camera_branch
+    return _with_eval_airways(arrays, tree, labeler.max_airways)
 
 
 def training_renderer_frames(n: int, seed: int, scene: LumenScene,
@@ -231,7 +234,8 @@ DISTANCE_BANDS_MM = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0)
 def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dict[int, str],
                     threshold: float = 0.5) -> dict:
     """Where one model's isVis and subVis errors are: per evaluated airway the positives,
-    true positives, false positives and false negatives, and isVis recall per band of the true
+    true positives, false positives and false negatives (and, for drawn poses, the positives and
+    true positives among the frames taken inside that airway), and isVis recall per band of the true
     reference point's distance (an airway seen only up to a few mm ahead: the camera near the
     end of the airway it is in, or a side branch's mouth)."""
     cols = np.nonzero(data["airways"])[0]
@@ -243,6 +247,10 @@ def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dic
             t, y = data[key][:, a].astype(bool), p[:, a] >= threshold
             row[key] = {"positives": int(t.sum()), "tp": int((t & y).sum()),
                         "fp": int((~t & y).sum()), "fn": int((t & ~y).sum())}
+        if "camera_branch" in data:  # seen from inside: the network must know where it is
+            inside = (data["camera_branch"] == a) & data["is_vis"][:, a].astype(bool)
+            row["is_vis_inside"] = {"positives": int(inside.sum()),
+                                    "tp": int((inside & (p_vis[:, a] >= threshold)).sum())}
         per_airway.append(row)
     t = data["is_vis"][:, cols].astype(bool)
     y = p_vis[:, cols] >= threshold
@@ -257,11 +265,15 @@ def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dic
 
 def print_breakdown(b: dict) -> None:
     print("errors of the first model (its last roll-view count):")
-    print("  airway           isVis pos   tp   fp   fn | subVis pos   tp   fp   fn")
+    print("  airway           isVis pos   tp   fp   fn | subVis pos   tp   fp   fn | from inside"
+          " pos   tp")
     for r in b["per_airway"]:
         v, s = r["is_vis"], r["sub_vis"]
+        i = r.get("is_vis_inside")
+        inside = f" | {i['positives']:>15} {i['tp']:>4}" if i else ""
         print(f"  {r['id']:>3} {r['name']:<12} {v['positives']:>5} {v['tp']:>4} {v['fp']:>4} "
-              f"{v['fn']:>4} | {s['positives']:>10} {s['tp']:>4} {s['fp']:>4} {s['fn']:>4}")
+              f"{v['fn']:>4} | {s['positives']:>10} {s['tp']:>4} {s['fp']:>4} {s['fn']:>4}"
+              + inside)
     print("  isVis recall by the true reference point's distance: " + ", ".join(
         f"{b_['from_mm']:g}-{b_['to_mm']:g} mm {b_['recall']:.2f} ({b_['positives']})"
         for b_ in b["is_vis_recall_by_distance"]))
