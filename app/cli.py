@@ -274,7 +274,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     )
     from app.pipeline.render import CameraModel
 
-    tubes = TubeConfig() if args.tube_fraction is None else TubeConfig(fraction=args.tube_fraction)
+    tubes = TubeConfig(**({} if args.tube_fraction is None else {"fraction": args.tube_fraction}),
+                       **({} if args.tube_prune is None
+                          else {"prune_probability": args.tube_prune}))
     config = DatasetConfig(
         shape=ShapeConfig(enabled=not args.no_reshape, tubes=tubes,
                           wall_offset_mm=tuple(args.mesh_offset)),
@@ -683,6 +685,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tube-fraction", type=float, metavar="F",
                    help="share of the reshaped copies built on a tube model of the plan's tree "
                         "instead of its mesh (default 0.5, TubeConfig's; 0: the mesh only)")
+    p.add_argument("--tube-prune", type=float, metavar="P",
+                   help="chance that a tube model leaves out a branch of generation 5 or deeper "
+                        "with its subtree (default 0, TubeConfig's: every branch built)")
     p.add_argument("--mesh-offset", type=float, nargs=2, default=(0.0, 0.0),
                    metavar=("LO", "HI"),
                    help="push each reshaped copy of the plan's mesh out along its normals by a "

@@ -159,13 +159,14 @@ def _perpendicular_basis(t: NDArray) -> tuple[NDArray, NDArray]:
     return u, np.cross(t, u)
 
 
-def branch_weights(tree: AirwayTree, config: PoseConfig, max_airways: int = MAX_AIRWAYS
-                   ) -> NDArray[np.float64]:
-    """(n_branches,) probabilities of drawing each branch (0 where not addressable or narrow)."""
+def branch_weights(tree: AirwayTree, config: PoseConfig, max_airways: int = MAX_AIRWAYS,
+                   absent: frozenset[int] = frozenset()) -> NDArray[np.float64]:
+    """(n_branches,) probabilities of drawing each branch (0 where not addressable, narrow or
+    ``absent`` from the scene's lumen)."""
     g = config.generation_weights
     w = np.zeros(len(tree))
     for br in tree.branches[:max_airways]:
-        if float(np.median(br.radii)) < config.min_radius_mm:
+        if float(np.median(br.radii)) < config.min_radius_mm or br.id in absent:
             continue
         gw = g[br.generation] if br.generation < len(g) else config.deeper_weight
         w[br.id] = gw * math.sqrt(max(br.length_mm, 1.0))
@@ -343,7 +344,10 @@ class LabelMaker:
     """Computes :class:`FrameLabels` for one tree and camera (the centerline stacked once)."""
 
     def __init__(self, tree: AirwayTree, camera: CameraModel, config: LabelConfig | None = None,
-                 *, max_airways: int = MAX_AIRWAYS) -> None:
+                 *, max_airways: int = MAX_AIRWAYS, absent: frozenset[int] = frozenset()
+                 ) -> None:
+        """``absent``: ids of branches the scene's lumen leaves out (never visible; a branch
+        whose children are all absent has no bifurcation to see)."""
         self.camera = camera
         self.config = config or LabelConfig()
         self.max_airways = int(max_airways)
@@ -355,7 +359,9 @@ class LabelMaker:
         self._idx = np.concatenate([np.arange(len(b.points)) for b in branches])
         ends = np.cumsum([len(b.points) for b in branches]) - 1
         self._last = ends  # global index of each branch's distal (bifurcation) point
-        self._has_children = np.array([bool(b.child_ids) for b in branches])
+        self._has_children = np.array([any(c not in absent for c in b.child_ids)
+                                       for b in branches])
+        self._present = ~np.isin(self._bid, np.fromiter(absent, dtype=np.int64, count=len(absent)))
         self._n = len(branches)
 
     def visible_points(self, ct_T_cam: NDArray, depth_mm: NDArray, lens=None
@@ -369,7 +375,8 @@ class LabelMaker:
                              f"{depth.shape}")
         p_cam = (self._points - m[:3, 3]) @ m[:3, :3]
         z = p_cam[:, 2]
-        cand = (z > cfg.min_depth_mm) & (np.linalg.norm(p_cam, axis=1) <= cfg.max_distance_mm)
+        cand = ((z > cfg.min_depth_mm) & (np.linalg.norm(p_cam, axis=1) <= cfg.max_distance_mm)
+                & self._present)
         k = cam.K
         zs = np.where(cand, z, 1.0)
         px = np.stack([k[0, 0] * p_cam[:, 0] / zs + k[0, 2], k[1, 1] * p_cam[:, 1] / zs + k[1, 2]],

@@ -14,6 +14,15 @@ branch), the lumen their union, meshed by marching cubes of its exact distance o
 random step. Each copy has its own cone spacing, radii and triangulation, so no two share a
 relief; where two daughters leave their parent their cones cross in a crease. The tree is the
 plan's own, so every label holds unchanged.
+
+The deep end of a plan's tree is the least sure part of it: the segmentation cuts thin airways
+short, splits them early or misses them, so a patient's branches past the segmental airways
+seldom match the plan's. Shown them, a network learns to tell a segmental airway from its
+neighbours by the plan's own deep branches it sees ahead (on the default phantom: leave out
+the tube model's branches past generation 4 and the one it had trained on finds the segmental
+airways from inside in 1-9 of every 43-47 frames instead of 23-29). Tube models can therefore
+leave out deep subtrees (``TubeConfig.prune_probability``); what a copy leaves out is not
+labelled visible in its frames and gets no camera poses.
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.phantom import cones_mesh
 from app.pipeline.sdf import RoundCone
 
-__all__ = ["TubeConfig", "draw_tube_mesh", "tree_cones"]
+__all__ = ["TubeConfig", "draw_tube_mesh", "pruned_subtrees", "tree_cones"]
 
 #: radii below this (mm) are raised to it: a tube thinner than the grid would break apart
 MIN_RADIUS_MM = 0.5
@@ -61,6 +70,11 @@ class TubeConfig:
         below the plan's radii would teach the network a narrower lumen than the patient's.
     step_mm : (float, float)
         The marching-cubes grid step.
+    prune_probability : float
+        Chance that a branch of generation ``prune_from_generation`` or deeper is left out of
+        a copy with everything beyond it (one draw per such branch; 0: every branch built).
+    prune_from_generation : int
+        The shallowest generation that may be left out.
     """
 
     fraction: float = 0.5
@@ -69,6 +83,8 @@ class TubeConfig:
     radius_factor: tuple[float, float] = (0.95, 1.15)
     wall_offset_mm: tuple[float, float] = (0.0, 0.6)
     step_mm: tuple[float, float] = (0.5, 0.8)
+    prune_probability: float = 0.0
+    prune_from_generation: int = 5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.fraction <= 1.0:
@@ -80,22 +96,29 @@ class TubeConfig:
         lo, hi = self.wall_offset_mm
         if not 0 <= lo <= hi:
             raise ValueError(f"wall_offset_mm must be 0 <= low <= high, got {(lo, hi)}")
+        if not 0.0 <= self.prune_probability <= 1.0:
+            raise ValueError(f"prune_probability must be in [0, 1], got {self.prune_probability}")
+        if self.prune_from_generation < 1:
+            raise ValueError("prune_from_generation must be >= 1 (the trachea stays), got "
+                             f"{self.prune_from_generation}")
 
 
 def tree_cones(tree: AirwayTree, *, spacing_mm: float = 1.0, smoothing_mm: float = 0.0,
                radius_factors: np.ndarray | None = None,
-               radius_offset_mm: float = 0.0) -> tuple[RoundCone, ...]:
+               radius_offset_mm: float = 0.0,
+               leave_out: frozenset[int] = frozenset()) -> tuple[RoundCone, ...]:
     """Round cones along every branch of ``tree``, between centerline points about
     ``spacing_mm`` apart (each branch's first and last point kept, so a child starts where its
     parent ends). The radii are median-filtered over 5 points, smoothed by a Gaussian of
     ``smoothing_mm`` along the branch (0: not), multiplied by ``radius_factors[branch
-    index]`` (default 1) and widened by ``radius_offset_mm``."""
+    index]`` (default 1) and widened by ``radius_offset_mm``. Branch ids in ``leave_out`` get
+    no cones."""
     if spacing_mm <= 0:
         raise ValueError(f"spacing_mm must be > 0, got {spacing_mm}")
     cones: list[RoundCone] = []
     for k, b in enumerate(tree.branches):
         pts = np.asarray(b.points, dtype=np.float64)
-        if len(pts) == 0:
+        if len(pts) == 0 or b.id in leave_out:
             continue
         radii = np.asarray(b.radii, dtype=np.float64)
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
@@ -119,14 +142,31 @@ def tree_cones(tree: AirwayTree, *, spacing_mm: float = 1.0, smoothing_mm: float
     return tuple(cones)
 
 
+def pruned_subtrees(rng: np.random.Generator, tree: AirwayTree, probability: float,
+                    from_generation: int) -> frozenset[int]:
+    """Ids of the branches left out when each branch of generation ``from_generation`` or
+    deeper is dropped, with its subtree, with ``probability`` (no draw when it is 0)."""
+    if probability <= 0:
+        return frozenset()
+    gone: set[int] = set()
+    for b in tree.branches:  # parents come before their children
+        parent_gone = b.parent_id is not None and b.parent_id in gone
+        drop = b.generation >= from_generation and rng.random() < probability
+        if parent_gone or drop:
+            gone.add(b.id)
+    return frozenset(gone)
+
+
 def draw_tube_mesh(rng: np.random.Generator, tree: AirwayTree, config: TubeConfig
-                   ) -> trimesh.Trimesh:
-    """A tube-model lumen of ``tree`` with its parameters drawn from ``config``."""
+                   ) -> tuple[trimesh.Trimesh, frozenset[int]]:
+    """A tube-model lumen of ``tree`` with its parameters drawn from ``config``, and the ids
+    of the branches it leaves out."""
     spacing = float(rng.uniform(*config.spacing_mm))
     smoothing = float(rng.uniform(*config.radius_smoothing_mm))
     factors = rng.uniform(*config.radius_factor, size=len(tree.branches))
     step = float(rng.uniform(*config.step_mm))
     offset = float(rng.uniform(*config.wall_offset_mm))
+    gone = pruned_subtrees(rng, tree, config.prune_probability, config.prune_from_generation)
     cones = tree_cones(tree, spacing_mm=spacing, smoothing_mm=smoothing,
-                       radius_factors=factors, radius_offset_mm=offset)
-    return cones_mesh(cones, step)
+                       radius_factors=factors, radius_offset_mm=offset, leave_out=gone)
+    return cones_mesh(cones, step), gone

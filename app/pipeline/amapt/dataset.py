@@ -195,12 +195,16 @@ def mesh_signed_distance(vertices_ct: NDArray, faces: NDArray
 
 @dataclass(frozen=True, eq=False)
 class LumenScene:
-    """What frames are made of: the centerline tree and the lumen mesh (LPS mm)."""
+    """What frames are made of: the centerline tree and the lumen mesh (LPS mm).
+
+    ``absent`` names the tree's branches the mesh leaves out (a pruned tube model's): they are
+    never labelled visible and get no camera poses."""
 
     tree: AirwayTree
     vertices_ct: NDArray
     faces: NDArray
     source: str = ""
+    absent: frozenset[int] = frozenset()
 
     @classmethod
     def from_plan(cls, plan_dir: str | os.PathLike) -> LumenScene:
@@ -240,8 +244,9 @@ class _SceneTools:
             smooth=cfg.smooth_shading)
         self.base_shading = self.renderer.shading
         self.sdf = mesh_signed_distance(v, f)
-        self.labels = LabelMaker(scene.tree, cfg.camera, cfg.labels, max_airways=cfg.max_airways)
-        self.weights = branch_weights(scene.tree, cfg.poses, cfg.max_airways)
+        self.labels = LabelMaker(scene.tree, cfg.camera, cfg.labels, max_airways=cfg.max_airways,
+                                 absent=scene.absent)
+        self.weights = branch_weights(scene.tree, cfg.poses, cfg.max_airways, absent=scene.absent)
 
 
 def scene_base(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> LumenScene:
@@ -254,9 +259,9 @@ def scene_base(scene: LumenScene, config: ShapeConfig, seed: int, key: int) -> L
     if not config.enabled:
         return scene
     if rng.random() < config.tubes.fraction:
-        mesh = draw_tube_mesh(rng, scene.tree, config.tubes)
+        mesh, gone = draw_tube_mesh(rng, scene.tree, config.tubes)
         return LumenScene(scene.tree, np.asarray(mesh.vertices), np.asarray(mesh.faces),
-                          scene.source)
+                          scene.source, absent=gone)
     offset = float(np.random.default_rng([int(seed), int(key), 0x0FF5]).uniform(
         *config.wall_offset_mm))
     if offset == 0:
@@ -284,7 +289,8 @@ def reshaped_scene(scene: LumenScene, config: ShapeConfig, seed: int, key: int) 
             > config.smoothing_max_edge_mm:
         passes = 0
     vertices = smooth_surface(mesh, passes).vertices
-    return LumenScene(reshape_tree(scene.tree, f), np.asarray(vertices), faces, scene.source)
+    return LumenScene(reshape_tree(scene.tree, f), np.asarray(vertices), faces, scene.source,
+                      absent=scene.absent)
 
 
 _GIVEN_CLEARANCE_MM = 0.3

@@ -9,18 +9,27 @@ import numpy as np
 import pytest
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
-from app.pipeline.amapt._dataset_tubes import TubeConfig, draw_tube_mesh, tree_cones
+from app.pipeline.amapt._dataset_tubes import (
+    TubeConfig,
+    draw_tube_mesh,
+    pruned_subtrees,
+    tree_cones,
+)
 from app.pipeline.amapt.dataset import (
     AppearanceConfig,
     DatasetConfig,
     FrameGenerator,
+    LabelMaker,
     LumenScene,
+    PoseConfig,
     ShapeConfig,
+    branch_weights,
+    camera_pose,
     mesh_signed_distance,
     scene_base,
 )
 from app.pipeline.phantom import cones_mesh
-from app.pipeline.render import CameraModel
+from app.pipeline.render import CameraModel, EndoscopeRenderer
 from app.pipeline.sdf import RoundCone, union_sdf
 
 
@@ -98,8 +107,8 @@ def test_a_wall_offset_widens_every_tube_after_its_factor():
     axis = np.concatenate([br.points[8:-8] for br in tree.branches])
     depth = {}
     for off in (0.0, 0.5):
-        m = draw_tube_mesh(np.random.default_rng(3), tree,
-                           TubeConfig(wall_offset_mm=(off, off), **base))
+        m, _ = draw_tube_mesh(np.random.default_rng(3), tree,
+                              TubeConfig(wall_offset_mm=(off, off), **base))
         depth[off] = -mesh_signed_distance(m.vertices, m.faces)(axis)
     np.testing.assert_allclose(depth[0.5] - depth[0.0], 0.5, atol=0.1)
     with pytest.raises(ValueError, match="wall_offset_mm"):
@@ -109,9 +118,9 @@ def test_a_wall_offset_widens_every_tube_after_its_factor():
 def test_drawn_tube_models_differ_from_copy_to_copy_and_hold_the_tree():
     tree = _y_tree()
     cfg = TubeConfig()
-    a = draw_tube_mesh(np.random.default_rng(1), tree, cfg)
-    b = draw_tube_mesh(np.random.default_rng(2), tree, cfg)
-    again = draw_tube_mesh(np.random.default_rng(1), tree, cfg)
+    (a, gone), (b, _) = (draw_tube_mesh(np.random.default_rng(k), tree, cfg) for k in (1, 2))
+    again, _ = draw_tube_mesh(np.random.default_rng(1), tree, cfg)
+    assert gone == frozenset()  # nothing left out by default
     np.testing.assert_array_equal(a.vertices, again.vertices)
     assert a.vertices.shape != b.vertices.shape or not np.allclose(a.vertices, b.vertices)
     for m in (a, b):
@@ -119,7 +128,8 @@ def test_drawn_tube_models_differ_from_copy_to_copy_and_hold_the_tree():
         axis = np.concatenate([br.points[4:-4] for br in tree.branches])
         assert mesh_signed_distance(m.vertices, m.faces)(axis).max() < -2.0
     for bad in (dict(fraction=1.5), dict(spacing_mm=(2.0, 1.0)), dict(step_mm=(0.0, 1.0)),
-                dict(radius_factor=(-1.0, 1.0)), dict(radius_smoothing_mm=(3.0, 2.0))):
+                dict(radius_factor=(-1.0, 1.0)), dict(radius_smoothing_mm=(3.0, 2.0)),
+                dict(prune_probability=1.5), dict(prune_from_generation=0)):
         with pytest.raises(ValueError):
             TubeConfig(**bad)
 
@@ -147,3 +157,53 @@ def test_a_share_of_the_reshaped_copies_starts_from_a_tube_model():
     assert all(fr.labels.is_vis[:3].any() for fr in frames)
     assert all(fr.branch_id_at_center in (-1, 0, 1, 2) for fr in frames)
     assert any(fr.branch_id_at_center >= 0 for fr in frames)
+
+
+def test_pruning_leaves_out_whole_subtrees_from_the_given_generation_on():
+    # a binary tree of generations 0-4, breadth first: branch k's children are 2k+1 and 2k+2
+    n = 31
+    gen = [int(math.log2(k + 1)) for k in range(n)]
+    tree = type("T", (), {"branches": [
+        type("B", (), {"id": k, "parent_id": None if k == 0 else (k - 1) // 2,
+                       "generation": gen[k]})() for k in range(n)]})()
+    assert pruned_subtrees(np.random.default_rng(0), tree, 0.0, 2) == frozenset()
+    assert pruned_subtrees(np.random.default_rng(0), tree, 1.0, 2) == frozenset(
+        k for k in range(n) if gen[k] >= 2)
+    sizes = set()
+    for seed in range(40):
+        gone = pruned_subtrees(np.random.default_rng(seed), tree, 0.5, 3)
+        assert all(gen[k] >= 3 for k in gone)
+        assert all(c in gone for k in gone for c in (2 * k + 1, 2 * k + 2) if c < n)
+        sizes.add(len(gone))
+    assert len(sizes) > 3  # the draws differ
+
+
+def test_a_pruned_tube_model_lacks_its_left_out_branches_and_its_frames_never_show_them():
+    tree = _y_tree()
+    cfg = TubeConfig(prune_probability=1.0, prune_from_generation=1, step_mm=(0.5, 0.5))
+    mesh, gone = draw_tube_mesh(np.random.default_rng(0), tree, cfg)
+    assert gone == frozenset({1, 2})
+    sdf = mesh_signed_distance(mesh.vertices, mesh.faces)
+    assert sdf(tree.branches[0].points[2:-12]).max() < -2.0  # the trachea is built
+    assert sdf(np.array([tree.branches[1].points[-1], tree.branches[2].points[-1]])).min() > 5.0
+    # looking down the trachea at the carina: the daughters are seen unless left out
+    camera = CameraModel(48, 48, math.radians(60))
+    full = cones_mesh(tuple(_exact_y()), 0.5)
+    pose = camera_pose(np.array([0.0, 0.0, 12.0]), np.array([0.0, 0.0, 1.0]), 0.0)
+    depth = EndoscopeRenderer(full.vertices, full.faces, camera=camera).render(pose).depth_mm
+    seen = LabelMaker(tree, camera)(pose, depth)
+    assert seen.is_vis[:3].all() and seen.sub_vis[0]
+    pruned = LabelMaker(tree, camera, absent=gone)(pose, depth)
+    assert pruned.is_vis[0] and not pruned.is_vis[1:3].any() and not pruned.sub_vis[0]
+    w = branch_weights(tree, PoseConfig(), absent=gone)
+    assert w[0] == pytest.approx(1.0) and not w[1:].any()
+    # the data set's copies: the scene records what it leaves out; no pose, no label there
+    plan_mesh = cones_mesh(tuple(_exact_y()), 0.7)
+    scene = LumenScene(tree, np.asarray(plan_mesh.vertices), np.asarray(plan_mesh.faces), "y")
+    shape = ShapeConfig(frames_per_shape=2, tubes=replace(cfg, fraction=1.0))
+    assert scene_base(scene, shape, 3, 0).absent == gone
+    gen = FrameGenerator(scene, DatasetConfig(camera=CameraModel(32, 24, math.radians(60)),
+                                              frames_per_shard=3, shape=shape,
+                                              appearance=AppearanceConfig(enabled=False)))
+    frames = [gen.frame(5, k) for k in range(4)]
+    assert all(fr.pose.branch_id == 0 and not fr.labels.is_vis[1:3].any() for fr in frames)
