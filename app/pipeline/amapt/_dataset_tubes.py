@@ -19,9 +19,9 @@ The deep end of a plan's tree is the least sure part of it: the segmentation cut
 short, splits them early or misses them, so a patient's branches past the segmental airways
 seldom match the plan's. Shown them, a network learns to tell a segmental airway from its
 neighbours by the plan's own deep branches it sees ahead (on the default phantom: leave out
-the tube model's branches past generation 4 and the one it had trained on finds the segmental
-airways from inside in 1-9 of every 43-47 frames instead of 23-29). Tube models can therefore
-leave out deep subtrees (``TubeConfig.prune_probability``); what a copy leaves out is not
+the tube model's branches past generation 4 and a network trained without this finds three
+segmental airways from inside in 1-9 of 41-47 frames each instead of 23-29). Tube models can
+therefore leave out deep subtrees (``TubeConfig.prune_probability``); what a copy leaves out is not
 labelled visible in its frames and gets no camera poses.
 """
 
