@@ -247,8 +247,9 @@ def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dic
             t, y = data[key][:, a].astype(bool), p[:, a] >= threshold
             row[key] = {"positives": int(t.sum()), "tp": int((t & y).sum()),
                         "fp": int((~t & y).sum()), "fn": int((t & ~y).sum())}
-        if "camera_branch" in data:  # seen from inside: the network must know where it is
-            inside = (data["camera_branch"] == a) & data["is_vis"][:, a].astype(bool)
+        cam = data.get("camera_branch")
+        if cam is not None and (cam >= 0).any():  # drawn poses: the network must know where it is
+            inside = (cam == a) & data["is_vis"][:, a].astype(bool)
             row["is_vis_inside"] = {"positives": int(inside.sum()),
                                     "tp": int((inside & (p_vis[:, a] >= threshold)).sum())}
         per_airway.append(row)
@@ -265,8 +266,9 @@ def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dic
 
 def print_breakdown(b: dict) -> None:
     print("errors of the first model (its last roll-view count):")
-    print("  airway           isVis pos   tp   fp   fn | subVis pos   tp   fp   fn | from inside"
-          " pos   tp")
+    has_inside = any("is_vis_inside" in r for r in b["per_airway"])
+    print("  airway           isVis pos   tp   fp   fn | subVis pos   tp   fp   fn"
+          + (" | from inside pos   tp" if has_inside else ""))
     for r in b["per_airway"]:
         v, s = r["is_vis"], r["sub_vis"]
         i = r.get("is_vis_inside")
