@@ -322,7 +322,32 @@ def cmd_average(args: argparse.Namespace) -> int:
 
     model, tree = average_models(args.models, args.weights)
     out = save_model(model, args.out, half=args.half, trained_on=tree)
-    print(f"wrote {out}: the average of {len(args.models)} models")
+    print(f"wrote {out}: the average of {len(args.models)} models (float32 inference until "
+          "'spreg calibrate' measures its int8 calibration)")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import time
+
+    from app.pipeline.amapt.dataset import open_dataset
+    from app.pipeline.amapt.quantize import (
+        calibrate_model_file,
+        dataset_calibration_frames,
+        int8_engine,
+    )
+
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    engine = int8_engine()
+    if engine is None:
+        raise SystemExit("this torch build has no quantised CPU engine: int8 inference is "
+                         "unavailable here, the model runs in float32")
+    frames = dataset_calibration_frames(open_dataset(args.dataset), args.frames)
+    t0 = time.perf_counter()
+    out = calibrate_model_file(args.model, frames, out=args.out)
+    print(f"wrote {out}: int8 calibration of the backbone on {len(frames)} frames of "
+          f"{args.dataset} ({engine} engine, {time.perf_counter() - t0:.0f} s)")
     return 0
 
 
@@ -410,6 +435,19 @@ def _add_train_parser(sub) -> None:
                    help="one weight per model (default: equal)")
     p.add_argument("--half", action="store_true", help="write float16")
     p.set_defaults(func=cmd_average)
+
+    p = sub.add_parser("calibrate", help="measure an AMAPT model's int8 calibration",
+                       description="Run frames of DATASET through MODEL's backbone, record the "
+                                   "range of every activation and store it in the model file "
+                                   "(or in the copy --out), atomically. The predictor then runs "
+                                   "the backbone in int8 on the CPU, about four times faster.")
+    p.add_argument("model", type=Path, metavar="MODEL", help="model file")
+    p.add_argument("dataset", type=Path, metavar="DATASET",
+                   help="data set folder written by 'spreg dataset'")
+    p.add_argument("--frames", type=int, default=256, help="frames to calibrate on (256)")
+    p.add_argument("--out", type=Path, metavar="MODEL_PT",
+                   help="write a calibrated copy instead of changing MODEL")
+    p.set_defaults(func=cmd_calibrate)
 
 
 def cmd_traverse(args: argparse.Namespace) -> int:

@@ -32,6 +32,11 @@ each model once per number of quarter-turned views per frame
 turns run as one batch, the answers turned back and averaged); the frames per second are
 then those of the whole batch.
 
+``--precision auto float32`` scores each model with the backbone in each precision
+(:class:`~app.pipeline.amapt.predictor.AmaptPredictor`'s ``precision``: ``auto``, the
+default, is int8 when the model file has an int8 calibration, see ``spreg calibrate``); the
+``prec`` column says which ran.
+
 ``--breakdown`` adds where the first model's errors are (with its last ``--roll-views``
 count): per airway the positives, true and false positives and false negatives of isVis
 and subVis, and isVis recall by the true reference point's distance.
@@ -195,11 +200,13 @@ def domain_gap(model: Path, n: int, seed: int, plan_dir: Path,
 
 
 def evaluate(model_path: Path, data: dict, roll_views: int = 1,
-             predictions: dict | None = None) -> dict:
+             predictions: dict | None = None, precision: str = "auto") -> dict:
     """Metrics and inference speed of one model on the held-out frames, each frame run as
-    ``roll_views`` quarter-turned views (the predictor's test-time augmentation); the
-    probabilities go into ``predictions`` (``p_vis``, ``p_sub``) when it is given."""
-    pred = AmaptPredictor(model_path, num_threads=None, roll_views=roll_views)
+    ``roll_views`` quarter-turned views (the predictor's test-time augmentation) with the
+    backbone in ``precision``; the probabilities go into ``predictions`` (``p_vis``,
+    ``p_sub``) when it is given."""
+    pred = AmaptPredictor(model_path, num_threads=None, roll_views=roll_views,
+                          precision=precision)
     n = len(data["images"])
     p_vis, p_sub, pos, direc, times = [], [], [], [], []
     pred.predict(data["images"][0], 0.0, 0)  # warm-up
@@ -222,7 +229,8 @@ def evaluate(model_path: Path, data: dict, roll_views: int = 1,
         predictions.update(p_vis=np.stack(p_vis), p_sub=np.stack(p_sub))
     cfg = pred.model.config
     return {"model": str(model_path), "backbone": cfg.backbone,
-            "input_px": list(cfg.image_size), "roll_views": roll_views, **m.report(),
+            "input_px": list(cfg.image_size), "roll_views": roll_views,
+            "precision": pred.precision, **m.report(),
             "inference_ms_median": 1e3 * float(np.median(times)),
             "inference_fps": 1.0 / float(np.median(times))}
 
@@ -309,11 +317,13 @@ def train_both(work: Path, frames: int, size: int, budget_min: float, lr: float,
     return paths[0], paths[1]
 
 
-COLUMNS = [("variant", "{:<8}"), ("roll_views", "{:>5d}"), ("is_vis_f1", "{:>9.3f}"),
+COLUMNS = [("variant", "{:<8}"), ("precision", "{:>7}"), ("roll_views", "{:>5d}"),
+           ("is_vis_f1", "{:>9.3f}"),
            ("sub_vis_f1", "{:>10.3f}"),
            ("position_error_median_mm", "{:>7.2f}"), ("orientation_error_median_deg", "{:>8.1f}"),
            ("inference_fps", "{:>6.1f}"), ("n_visible", "{:>9d}")]
-HEADERS = ["variant", "views", "isVis_F1", "subVis_F1", "pos_mm", "orient_deg", "fps", "n_visible"]
+HEADERS = ["variant", "prec", "views", "isVis_F1", "subVis_F1", "pos_mm", "orient_deg", "fps",
+           "n_visible"]
 
 
 def main() -> None:
@@ -342,6 +352,10 @@ def main() -> None:
                     default=[1, SurveyConfig.roll_views], metavar="V",
                     help="score each model with each of these numbers of quarter-turned views "
                          "per frame (1, 2, 4; default 1 and the workstation's 4)")
+    ap.add_argument("--precision", nargs="+", choices=("auto", "int8", "float32"),
+                    default=["auto"], metavar="P",
+                    help="backbone precision(s) to score: auto (int8 when the file is "
+                         "calibrated), int8, float32 (default: auto)")
     ap.add_argument("--breakdown", action="store_true",
                     help="also print where the first model's errors are: per airway, and "
                          "isVis recall by the true reference point's distance")
@@ -387,9 +401,11 @@ def main() -> None:
           f"{int(data['is_vis'][:, data['airways']].sum())} visible (frame, airway) pairs of "
           f"generations 0-3")
     first_pred: dict = {}
+    runs = [(name, path, prec, views) for name, path in models.items()
+            for prec in args.precision for views in args.roll_views]
     rows = [{"variant": name, **evaluate(Path(path), data, views,
-                                         first_pred if k == 0 else None)}
-            for k, (name, path) in enumerate(models.items()) for views in args.roll_views]
+                                         first_pred if k == 0 else None, prec)}
+            for k, (name, path, prec, views) in enumerate(runs)]
     print(f"CPU: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (fps is this "
           "machine's, shared)")
     print(" ".join(f"{h:>{len(fmt.format(rows[0][c]))}}" for h, (c, fmt) in
@@ -408,7 +424,7 @@ def main() -> None:
                          args.seed, args.gap, poses)
         print("domain gap (same poses, the first model):")
         for r in gap:
-            print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[2:6]))
+            print(f"  {r['variant']:<40}" + " ".join(fmt.format(r[c]) for c, fmt in COLUMNS[3:7]))
     OUT.mkdir(exist_ok=True)
     report = {"held_out": {"n_frames": len(data["images"]), "seed": args.seed,
                            "camera": "SimCameraCore 224 x 224 px, 60 deg",

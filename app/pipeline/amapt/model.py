@@ -52,9 +52,11 @@ __all__ = [
     "average_models",
     "load_model",
     "preprocess",
+    "read_int8_calibration",
     "read_model_config",
     "read_model_tree",
     "save_model",
+    "write_int8_calibration",
     "token_grid",
 ]
 
@@ -255,6 +257,8 @@ def save_model(model: AmaptModel, path: str | os.PathLike, *, half: bool = False
     airways only (:func:`read_model_tree`). The file is a ``torch.save`` dictionary that
     :func:`torch.load` reads with ``weights_only=True``: ``format``, ``version``, ``config``
     (the JSON text), ``dtype``, ``state_dict`` and, when known, ``trained_on`` (JSON text).
+    New weights have no int8 calibration: :func:`write_int8_calibration` adds one
+    (``int8_calibration``, the observers' state of :mod:`app.pipeline.amapt.quantize`).
     """
     state = {}
     for name, t in model.state_dict().items():
@@ -326,6 +330,31 @@ def average_models(paths: list[str | os.PathLike], weights: list[float] | None =
                      if t.is_floating_point() else t)
     models[0].load_state_dict(avg)
     return models[0].eval(), trees[0]
+
+
+def read_int8_calibration(path: str | os.PathLike) -> dict[str, torch.Tensor] | None:
+    """The backbone's int8 calibration stored in a model file
+    (:func:`~app.pipeline.amapt.quantize.calibrate`), or None when it has none."""
+    p, payload = _read_payload(path)
+    state = payload.get("int8_calibration")
+    if state is None:
+        return None
+    if not isinstance(state, dict) or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise ModelFileError(f"{p}: bad field 'int8_calibration'")
+    return state
+
+
+def write_int8_calibration(path: str | os.PathLike, state: dict[str, torch.Tensor],
+                           out: str | os.PathLike | None = None) -> Path:
+    """Store ``state`` as the int8 calibration of the model file ``path``, in place or into a
+    copy ``out`` (atomically; the weights and the other fields are kept as they are)."""
+    p, payload = _read_payload(path)
+    payload["int8_calibration"] = {str(k): v.detach().to("cpu").clone()
+                                   for k, v in state.items()}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    return write_bytes_atomic(p if out is None else out, buf.getvalue())
 
 
 def read_model_tree(path: str | os.PathLike) -> dict | None:

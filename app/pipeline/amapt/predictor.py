@@ -7,11 +7,14 @@ there. :func:`pitch_yaw_to` gives the steering angles toward one airway's refere
 :func:`attention_overlay` the picture of where the network looked (paper Fig. 4b).
 
 Speed. The frame is resized to the model's ``image_size`` (the field of view is unchanged, so
-the outputs in ``cam`` are too) and run under :func:`torch.inference_mode`. With the default
-network (resnet18 at 160 x 160 px) one frame takes about 20 ms on 2 CPU cores: 50 frames/s,
-measured by ``bench/amapt.py``; on the CPU the network runs channels-last (NHWC), which gives
-the same outputs about 15 % faster. ``num_threads`` sets torch's intra-op threads, which is a
-process-wide setting.
+the outputs in ``cam`` are too) and run under :func:`torch.inference_mode`. On the CPU the
+network runs channels-last (NHWC), which gives the same outputs about 15 % faster, and, when
+the model file carries an int8 calibration (``spreg calibrate``; ``spreg train`` adds one), its
+ResNet backbone runs in 8-bit integers (:mod:`app.pipeline.amapt.quantize`): about four times
+faster than float32 on this project's 2-core machine, with F1 and errors unchanged to the
+third digit (``bench/amapt.py --precision int8 float32``). ``precision`` chooses: ``"auto"``
+(int8 when it can), ``"int8"`` or ``"float32"``. ``num_threads`` sets torch's intra-op
+threads, which is a process-wide setting.
 
 Roll views (test-time augmentation). The camera's roll is arbitrary (the training poses draw
 it uniformly), so the same scene rolled by a quarter turn is another valid input whose answer,
@@ -28,6 +31,7 @@ mean is better than any one of them: on the 1,000 benchmark frames the nineteent
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +40,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from app.pipeline.amapt.model import AmaptOutput, load_model, preprocess
+from app.pipeline.amapt.model import AmaptOutput, load_model, preprocess, read_int8_calibration
+from app.pipeline.amapt.quantize import CalibrationError, int8_backbone
 from app.pipeline.perception import AirwayPrediction, steering_angles
 
 __all__ = [
@@ -70,6 +75,9 @@ class AmaptPrediction(AirwayPrediction):
 
     attention_hw: NDArray[np.float32] | None = None
 
+
+#: Precisions :class:`AmaptPredictor` runs the backbone in.
+PRECISIONS = ("auto", "int8", "float32")
 
 #: Numbers of roll views :class:`AmaptPredictor` takes: the frame alone, it and its half
 #: turn, or its four quarter turns.
@@ -141,12 +149,18 @@ class AmaptPredictor:
         labels do not exist) and say nothing, so they are reported invisible. None: all.
     roll_views : 1, 2 or 4 quarter-turned views of each frame averaged (see the module notes);
         needs a square network input.
+    precision : "auto" (default): the backbone in int8 when the file has an int8 calibration
+        and the device is the CPU, else float32; "int8": int8 or an error; "float32": never
+        int8. The one in use is :attr:`precision` (see the module notes).
     """
 
     def __init__(self, model_path: str | os.PathLike, device: str | torch.device = "cpu",
                  threshold: float = 0.5, num_threads: int | None = None,
-                 airways: int | None = None, roll_views: int = 1) -> None:
+                 airways: int | None = None, roll_views: int = 1,
+                 precision: str = "auto") -> None:
         _turns(roll_views)
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold}")
         if airways is not None and airways < 1:
@@ -162,6 +176,7 @@ class AmaptPredictor:
                                else torch.contiguous_format)
         self.model = self.model.to(memory_format=self._memory_format)
         self.model_path = Path(model_path)
+        self.precision = self._backbone_precision(precision)
         self.threshold = float(threshold)
         self.airways = None if airways is None else min(int(airways), self.model.max_airways)
         h, w = self.model.config.image_size
@@ -169,6 +184,28 @@ class AmaptPredictor:
             raise ValueError(f"roll views need a square network input, this one is {h} x {w}")
         self.roll_views = int(roll_views)
         self.last_output: AmaptOutput | None = None
+
+    def _backbone_precision(self, wanted: str) -> str:
+        """Put the int8 backbone in when ``wanted`` allows it; returns the precision in use."""
+        if wanted == "float32":
+            return "float32"
+        state = read_int8_calibration(self.model_path)
+        if wanted == "auto" and (state is None or self.device.type != "cpu"):
+            return "float32"
+        if self.device.type != "cpu":
+            raise ValueError(f"int8 inference runs on the CPU, not on {self.device}")
+        if state is None:
+            raise ValueError(f"{self.model_path} has no int8 calibration: add one with "
+                             "'spreg calibrate MODEL DATASET'")
+        try:
+            self.model.backbone = int8_backbone(self.model.backbone, state, self.image_size)
+        except (CalibrationError, RuntimeError) as exc:
+            if wanted == "int8":
+                raise
+            warnings.warn(f"{self.model_path}: int8 inference unavailable ({exc}); running "
+                          "float32", RuntimeWarning, stacklevel=3)
+            return "float32"
+        return "int8"
 
     @classmethod
     def default(cls, **kwargs) -> AmaptPredictor:

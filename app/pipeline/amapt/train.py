@@ -10,7 +10,9 @@
   an uninterrupted run;
 - ``model.pt``: the weights (:func:`~app.pipeline.amapt.model.save_model`) after the last
   epoch, or when the time budget runs out, with the signature of the data set's airway tree
-  (:mod:`~app.pipeline.amapt.tree_match`);
+  (:mod:`~app.pipeline.amapt.tree_match`) and, where torch has a quantised CPU engine, the
+  int8 calibration of its backbone measured on up to 256 validation frames
+  (:mod:`~app.pipeline.amapt.quantize`);
 - ``history.json``: per epoch, the mean training loss terms and the validation metrics.
 
 Data. Frames are split by frame into training and validation (``val_fraction``, a seeded
@@ -75,6 +77,7 @@ from app.pipeline.amapt.model import (
     save_model,
     token_grid,
 )
+from app.pipeline.amapt.quantize import calibrate_model_file, int8_engine
 from app.pipeline.amapt.tree_match import tree_signature
 from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
 
@@ -585,6 +588,9 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
     model_path = out / MODEL
     if env.main:
         save_model(model, model_path, half=config.half, trained_on=_trained_on(dataset, tree))
+        if int8_engine() is not None:  # the int8 backbone's activation ranges, for inference
+            pool = frames["images"][val_idx] if len(val_idx) else frames["images"]
+            calibrate_model_file(model_path, pool)
     if env.active:
         dist.barrier()
     return TrainResult(model_path, ckpt_path, tuple(history), step, epoch, stopped,

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from app.pipeline.amapt.dataset import AppearanceConfig, DatasetConfig, generate_dataset
-from app.pipeline.amapt.model import load_model, read_model_tree
+from app.pipeline.amapt.model import load_model, read_int8_calibration, read_model_tree
+from app.pipeline.amapt.quantize import int8_engine
 from app.pipeline.amapt.train import (
     CheckpointError,
     TrainConfig,
@@ -65,6 +66,8 @@ def test_the_loss_falls_and_the_files_are_written(tiny, tmp_path):
     assert model.config.image_size == (64, 64) and model.config.max_airways == 300
     assert read_model_tree(res.model_path) == tree_signature(scene.tree)  # whose ids these are
     assert read_model_tree(res.model_path)["tree_sha256"] == ds.manifest["plan"]["tree_sha256"]
+    if int8_engine() is not None:  # calibrated for int8 inference on the validation frames
+        assert read_int8_calibration(res.model_path)
     with pytest.raises(FileExistsError, match="resume"):
         train(TrainConfig(epochs=6, **TINY), ds, tmp_path / "m")
 
@@ -199,3 +202,27 @@ def test_the_cli_stops_at_max_steps(tiny, tmp_path, capsys):
     assert "4 steps, 1 epochs" in printed and "(max steps reached)" in printed
     assert [e["step"] for e in json.loads((out / "history.json").read_text())["epochs"]] == [3]
     assert (out / "model.pt").is_file()
+
+
+def test_the_cli_calibrates_a_model_for_int8(tiny, tmp_path, capsys):
+    """``spreg calibrate MODEL DATASET --out COPY``: the copy runs int8, MODEL is unchanged."""
+    from app.cli import main
+    from app.pipeline.amapt.model import AmaptModel, save_model
+    from app.pipeline.amapt.predictor import AmaptPredictor
+
+    if int8_engine() is None:
+        pytest.skip("this torch build has no quantised CPU engine")
+    _, ds = tiny
+    model = save_model(AmaptModel("resnet18", max_airways=300, d_model=16, image_size=(64, 64),
+                                  head_hidden=32), tmp_path / "m.pt")
+    threads = torch.get_num_threads()
+    try:
+        assert main(["calibrate", str(model), str(ds.path), "--frames", "10",
+                     "--out", str(tmp_path / "q.pt")]) == 0
+        assert "on 10 frames" in capsys.readouterr().out
+        assert read_int8_calibration(model) is None
+        assert AmaptPredictor(tmp_path / "q.pt", num_threads=1).precision == "int8"
+        assert main(["calibrate", str(model), str(ds.path), "--frames", "0"]) == 2
+        assert main(["calibrate", str(tmp_path / "none.pt"), str(ds.path)]) == 2
+    finally:
+        torch.set_num_threads(threads)
