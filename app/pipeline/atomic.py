@@ -1,7 +1,10 @@
 """Write files and folders so that a crash never leaves them half-written.
 
 Files go through a temporary file in the same folder and ``os.replace``; folders are built
-under a temporary sibling name and renamed into place.
+under a temporary sibling name and renamed into place. Both end with the permissions a plain
+``open`` or ``mkdir`` would give them under the process's umask (the temporary names are
+private while they are written), so saved sessions and results stay readable by the
+engineers who review them.
 """
 
 from __future__ import annotations
@@ -16,6 +19,13 @@ from pathlib import Path
 
 __all__ = ["atomic_dir", "write_bytes_atomic", "write_json_atomic", "write_text_atomic"]
 
+# The umask, read once at import (setting it is the only way to read it, and doing that later,
+# with the server's threads running, could let another thread create a file meanwhile).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+FILE_MODE = 0o666 & ~_UMASK
+DIR_MODE = 0o777 & ~_UMASK
+
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file in the same folder."""
@@ -27,6 +37,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -58,6 +69,7 @@ def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
     try:
         yield tmp
+        os.chmod(tmp, DIR_MODE)
         if final.exists():
             old = final.with_name(f".{final.name}.old-{os.getpid()}")
             os.replace(final, old)

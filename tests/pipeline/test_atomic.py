@@ -1,0 +1,52 @@
+"""Atomic writes: all or nothing, and the permissions of a plain write, not of a temp file."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import pytest
+
+from app.pipeline.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def _umask() -> int:
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def test_a_written_file_gets_the_mode_of_a_plain_open(tmp_path):
+    plain = tmp_path / "plain.bin"
+    plain.write_bytes(b"x")
+    out = write_bytes_atomic(tmp_path / "result.json", b"{}")
+    assert _mode(out) == _mode(plain) == 0o666 & ~_umask()
+    assert {p.name for p in tmp_path.iterdir()} == {"plain.bin", "result.json"}
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    target = tmp_path / "result.json"
+    write_json_atomic(target, {"a": 1})
+    with pytest.raises(TypeError):
+        write_json_atomic(target, {"a": object()})
+    assert target.read_text() == '{"a":1}'
+    assert [p.name for p in tmp_path.iterdir()] == ["result.json"]
+
+
+def test_a_built_folder_gets_the_mode_of_a_plain_mkdir(tmp_path):
+    (tmp_path / "plain").mkdir()
+    with atomic_dir(tmp_path / "session") as d:
+        (d / "a.txt").write_text("a")
+    assert _mode(tmp_path / "session") == _mode(tmp_path / "plain") == 0o777 & ~_umask()
+    assert (tmp_path / "session" / "a.txt").read_text() == "a"
+
+
+def test_a_failed_folder_leaves_nothing(tmp_path):
+    with pytest.raises(RuntimeError), atomic_dir(tmp_path / "session") as d:
+        (d / "a.txt").write_text("a")
+        raise RuntimeError("stop")
+    assert list(tmp_path.iterdir()) == []
