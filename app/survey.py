@@ -38,7 +38,7 @@ from app.devices.sim.world import (
     anatomy_from_plan,
 )
 from app.pipeline.airway_tree import AirwayTree
-from app.pipeline.perception import Perceiver
+from app.pipeline.perception import Perceiver, describe_perceiver
 from app.pipeline.phantom import PhantomTruth, load_phantom_truth
 from app.pipeline.plan import Plan
 from app.pipeline.registration import RegistrationResult, da_icp
@@ -272,7 +272,8 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
     meta = SessionMeta(case_id=case_id, plan_id=plan_id, extra={
         "simulated": True, "sim_seed": cfg.seed, "perceiver": cfg.perceiver,
         "anatomy": "phantom truth" if sim.truth is not None else "plan surface",
-        "route": route.describe(), "landmarks": list(cfg.landmarks)})
+        "route": route.describe(), "landmarks": list(cfg.landmarks),
+        "perception": describe_perceiver(perc)})
     rec = SessionRecorder(out_dir, meta, camera_rate_hz=cfg.camera_rate_hz,
                           clock=lambda: world.t_s)
     pilot = Autopilot(dev.camera, dev.tracker, dev.robot, plan.tree, route, perc,

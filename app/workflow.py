@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from app import __version__
 from app._workflow_state import ControlOwnership, Step, StepStatus, StepView, WorkflowError
 from app.ct_source import AllowedRoots, BrowseEntry, SeriesChoice, describe_series, list_series
+from app.pipeline.perception import describe_perceiver
 from app.pipeline.transforms import transform_points
 from app.sessions import SessionIndex, SessionMeta, SessionRecorder, new_session_folder
 from app.sessions import write_result as write_session_result
@@ -520,7 +521,8 @@ class Workflow:
         meta = SessionMeta(case_id=self.case_id or "case", plan_id=plan.ct_info.series_instance_uid
                            or None, extra={"backend": self.backend.name, "seed": self.sim_seed,
                                            "model": self._model_kind, "speed": self._speed,
-                                           "route": self._route.describe()})
+                                           "route": self._route.describe(),
+                                           "perception": describe_perceiver(perceiver)})
         rec = SessionRecorder(folder, meta, index=self.index)
         ap = self.backend.make_autopilot(dev, plan, self._route, perceiver, rec)
         with self._lock:

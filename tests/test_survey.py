@@ -35,6 +35,7 @@ def test_traverse_reaches_the_landmarks_records_and_registers(small_plan, tmp_pa
     assert "survey done" in text and "confidence high" in text
     session = load_session(out)
     assert session.status == "complete" and len(session.frames) > 100
+    assert session.meta["extra"]["perception"]["kind"] == "oracle"
     em_t = session.em.t_s
     assert 19.5 <= (len(em_t) - 1) / (em_t[-1] - em_t[0]) <= 20.5  # the tracker's 20 Hz
     kinds = [e.kind for e in session.events]

@@ -14,7 +14,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["AirwayPrediction", "Perceiver", "PredictionSmoother", "steering_angles"]
+__all__ = ["AirwayPrediction", "Perceiver", "PredictionSmoother", "describe_perceiver",
+           "steering_angles"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +62,16 @@ class Perceiver(Protocol):
 
     def predict(self, image: NDArray[np.uint8], t_s: float, frame_index: int
                 ) -> AirwayPrediction: ...
+
+
+def describe_perceiver(perceiver: Perceiver) -> dict:
+    """A JSON-able description of ``perceiver`` for a session's metadata: its own
+    ``describe()`` when it has one (the AMAPT predictor: weights, precision, roll views),
+    else its class name."""
+    describe = getattr(perceiver, "describe", None)
+    if callable(describe):
+        return dict(describe())
+    return {"kind": type(perceiver).__name__}
 
 
 def steering_angles(reference_cam_mm: NDArray) -> tuple[float, float]:

@@ -50,6 +50,10 @@ class OraclePerceiver:
                                            camera=self.camera)
         self._labels = LabelMaker(tree, self.camera, max_airways=max_airways)
 
+    def describe(self) -> dict:
+        """For a session's metadata: perfect labels from the simulator's true pose."""
+        return {"kind": "oracle", "label_size_px": self.camera.width}
+
     def predict(self, image: NDArray[np.uint8], t_s: float, frame_index: int
                 ) -> AirwayPrediction:
         ct_T_cam = self._world.true_ct_T_cam()

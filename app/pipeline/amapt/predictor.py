@@ -30,6 +30,7 @@ mean is better than any one of them: on the 1,000 benchmark frames the nineteent
 
 from __future__ import annotations
 
+import hashlib
 import os
 import warnings
 from dataclasses import dataclass
@@ -206,6 +207,20 @@ class AmaptPredictor:
                           "float32", RuntimeWarning, stacklevel=3)
             return "float32"
         return "int8"
+
+    def describe(self) -> dict:
+        """What this predictor runs, for a session's metadata: the weights (file name and
+        SHA-256), the network, its input size, the backbone's precision, the roll views and
+        the decision threshold."""
+        digest = hashlib.sha256()
+        with open(self.model_path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+        cfg = self.model.config
+        return {"kind": "amapt", "model": self.model_path.name, "model_sha256": digest.hexdigest(),
+                "backbone": cfg.backbone, "image_size": list(cfg.image_size),
+                "precision": self.precision, "roll_views": self.roll_views,
+                "threshold": self.threshold}
 
     @classmethod
     def default(cls, **kwargs) -> AmaptPredictor:

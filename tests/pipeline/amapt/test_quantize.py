@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import types
 import warnings
 from pathlib import Path
@@ -105,6 +106,10 @@ def test_the_predictor_runs_int8_when_the_file_is_calibrated(model_file, calibra
     auto = AmaptPredictor(calibrated, num_threads=threads, roll_views=4)
     forced = AmaptPredictor(calibrated, num_threads=threads, roll_views=4, precision="float32")
     assert (plain.precision, auto.precision, forced.precision) == ("float32", "int8", "float32")
+    described = auto.describe()  # what a session's metadata records
+    assert described["precision"] == "int8" and forced.describe()["precision"] == "float32"
+    assert described["model_sha256"] == hashlib.sha256(calibrated.read_bytes()).hexdigest()
+    assert described["roll_views"] == 4 and described["image_size"] == [64, 64]
     p_int8, p_float = auto.predict(frame, 0.0, 0), forced.predict(frame, 0.0, 0)
     np.testing.assert_allclose(p_int8.p_visible, p_float.p_visible, atol=0.05)
     np.testing.assert_allclose(p_int8.reference_cam_mm, p_float.reference_cam_mm, atol=1.0)
