@@ -130,6 +130,7 @@ class SimBackend:
             cache_root() / "models")
         self.training = training or PatientTrainingConfig()
         self._trained: str | None = None  # the summary of the last patient training
+        self._precision: dict[str, str] = {}  # model kind -> its prepared backbone precision
 
     def start_weights(self, cfg: PatientTrainingConfig) -> str | None:
         """The weights a patient training starts from: ``cfg.init_weights`` when set, else the
@@ -156,7 +157,7 @@ class SimBackend:
     def model_note(self, kind: str) -> str:
         if kind == TRAIN_KIND:
             if self._trained is not None:
-                return f"AMAPT {self._trained}"
+                return f"AMAPT {self._trained}{self._precision_note(kind)}"
             t = self.training
             init = self.start_weights(t)
             if init is None:
@@ -177,7 +178,8 @@ class SimBackend:
                     "only).")
         return (f"AMAPT network with the shipped weights ({self.weights.name}), trained on the "
                 "demo phantom's plan: for any other plan they are refused, because their airway "
-                f"ids name that plan's airways; choose {TRAIN_KIND} there.")
+                f"ids name that plan's airways; choose {TRAIN_KIND} there."
+                f"{self._precision_note(kind)}")
 
     def prepare_model(self, kind: str, plan: Plan, progress: Progress, *,
                       train_minutes: float | None = None) -> Any:
@@ -190,8 +192,25 @@ class SimBackend:
         if kind == "amapt":
             from app.survey import make_perceiver
 
-            return make_perceiver("amapt", plan, model_path=self.weights)
+            return self._prepared_amapt(kind, make_perceiver("amapt", plan,
+                                                             model_path=self.weights))
         return None
+
+    def _prepared_amapt(self, kind: str, perceiver: Any) -> Any:
+        """Note the backbone precision ``perceiver`` runs in, for :meth:`model_note`."""
+        precision = getattr(perceiver, "precision", None)
+        if precision is not None:
+            self._precision[kind] = str(precision)
+        return perceiver
+
+    def _precision_note(self, kind: str) -> str:
+        precision = self._precision.get(kind)
+        if precision == "int8":
+            return " Its backbone runs in 8-bit integers on the CPU (int8 calibration)."
+        if precision == "float32":
+            return (" Its backbone runs in float32 (the weights have no int8 calibration; "
+                    "'spreg calibrate' adds one, which makes it faster on the CPU).")
+        return ""
 
     def _train(self, plan: Plan, progress: Progress, minutes: float | None) -> Any:
         from app.pipeline.amapt.patient import train_for_patient
@@ -212,7 +231,8 @@ class SimBackend:
             shutil.rmtree(folder, ignore_errors=True)
             raise
         self._trained = result.summary()
-        return make_perceiver("amapt", plan, model_path=result.model_path)
+        return self._prepared_amapt(TRAIN_KIND, make_perceiver("amapt", plan,
+                                                                model_path=result.model_path))
 
     def open_devices(self, plan: Plan, *, seed: int, speed: float) -> DeviceSet:
         from app.devices.sim.world import RealTimeDriver, SimConfig

@@ -155,6 +155,7 @@ def test_real_planning_reports_progress_and_can_be_cancelled(tmp_path, phantom_d
 def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir, fast_plan):
     from app.pipeline.amapt.patient import PatientTrainingConfig
     from app.pipeline.amapt.predictor import AmaptPredictor
+    from app.pipeline.amapt.quantize import int8_engine
     from app.workflow_backend import TRAIN_KIND, SimBackend
 
     tiny = PatientTrainingConfig(n_frames=40, image_px=64, batch_size=8, d_model=16,
@@ -186,6 +187,8 @@ def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir,
     assert {"rendering", "training:"} <= messages
     snap = wf.snapshot()
     assert snap.model_kind == TRAIN_KIND and "trained on 40 frames" in snap.model_note
+    # spreg train's calibration makes the patient's model run its backbone in int8
+    assert ("8-bit integers" in snap.model_note) == (int8_engine() is not None)
     (run,) = (tmp_path / "models").iterdir()  # the cancelled run left nothing behind
     assert (run / "model" / "model.pt").is_file() and (run / "model" / "history.json").is_file()
     perceiver = backend.make_perceiver(TRAIN_KIND, wf._prepared, wf._plan, None)
