@@ -8,13 +8,13 @@ there. :func:`pitch_yaw_to` gives the steering angles toward one airway's refere
 
 Speed. The frame is resized to the model's ``image_size`` (the field of view is unchanged, so
 the outputs in ``cam`` are too) and run under :func:`torch.inference_mode`. On the CPU the
-network runs channels-last (NHWC), which gives the same outputs about 15 % faster, and, when
-the model file carries an int8 calibration (``spreg calibrate``; ``spreg train`` adds one), its
-ResNet backbone runs in 8-bit integers (:mod:`app.pipeline.amapt.quantize`): about four times
-faster than float32 on this project's 2-core machine, with F1 and errors unchanged to the
-third digit (``bench/amapt.py --precision int8 float32``). ``precision`` chooses: ``"auto"``
-(int8 when it can), ``"int8"`` or ``"float32"``. ``num_threads`` sets torch's intra-op
-threads, which is a process-wide setting.
+network runs channels-last (NHWC), which gives the same outputs about 15 % faster, and, when the
+model file carries an int8 calibration (``spreg calibrate``; ``spreg train`` adds one), its
+ResNet backbone runs in 8-bit integers (:mod:`app.pipeline.amapt.quantize`): 2-4 times faster
+than float32 on this project's 2-core machines (AVX2 and AVX-512 VNNI hosts), with F1 and errors
+unchanged to the third digit (``bench/amapt.py --precision int8 float32``). ``precision``
+chooses: ``"auto"`` (int8 when it can), ``"int8"`` or ``"float32"``. ``num_threads`` sets
+torch's intra-op threads, which is a process-wide setting.
 
 Roll views (test-time augmentation). The camera's roll is arbitrary (the training poses draw
 it uniformly), so the same scene rolled by a quarter turn is another valid input whose answer,
@@ -24,8 +24,8 @@ its centre); the probabilities are averaged, and so are the points and direction
 is turned back into the frame's ``cam``. The views' errors are partly independent, so their
 mean is better than any one of them: on the 1,000 benchmark frames the nineteenth model scores
 0.862 isVis F1, 0.817 subVis F1, 2.70 mm and 6.8 deg alone and 0.889, 0.835, 2.14 mm and
-5.5 deg with four views (``bench/amapt.py --roll-views``), at about 2.7 times the time of one
-(19 against 52 frames/s on 2 cores).
+5.5 deg with four views (``bench/amapt.py --roll-views``), at about three times the time of
+one (int8: 25 against 76 frames/s on 2 cores of an AVX2 host).
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
 """Int8 inference of the AMAPT backbone: post-training static quantisation on the CPU.
 
 The ResNet backbone is nearly all of the network's arithmetic. Run in 8-bit integers (PyTorch's
-FX graph-mode quantisation, the ``x86`` engine: oneDNN/FBGEMM kernels that use AVX-512 VNNI where
-the CPU has it) it is about four times faster than in float32 on this project's 2-core machine,
-and the outputs barely move (``bench/amapt.py --precision``). The projection, attention and
-heads stay in float32: they are small, and the attention map M is displayed and compared with
-the gaze prior.
+FX graph-mode quantisation, the ``x86`` engine: oneDNN/FBGEMM kernels that use AVX-512 VNNI
+where the CPU has it) it is about four times faster than in float32 on this project's 2-core
+machine with AVX-512 VNNI and about twice as fast on one with AVX2 only, and the outputs barely
+move (``bench/amapt.py --precision``). The projection, attention and heads stay in float32: they
+are small, and the attention map M is displayed and compared with the gaze prior.
 
 Static quantisation needs the range of every activation, measured once on representative
 frames ("calibration"). :func:`calibrate` runs frames through an observed copy of the backbone
