@@ -482,6 +482,7 @@ def cmd_traverse(args: argparse.Namespace) -> int:
     cfg = SurveyConfig(seed=args.seed, perceiver=kind,
                        model_path=None if args.model is None else str(args.model),
                        roll_views=args.roll_views or SurveyConfig.roll_views,
+                       precision=args.precision,
                        landmarks=tuple(args.landmarks) if args.landmarks else DEFAULT_LANDMARKS,
                        record_video=not args.no_video)
     cfg = dataclasses.replace(cfg, autopilot=dataclasses.replace(
@@ -531,6 +532,9 @@ def _add_traverse_parser(sub) -> None:
     p.add_argument("--roll-views", type=int, choices=(1, 2, 4), default=None,
                    help="quarter-turned views of each frame the AMAPT predictor averages "
                         "(default 4; 1: the frame alone, the fastest)")
+    p.add_argument("--precision", choices=("auto", "int8", "float32"), default="auto",
+                   help="the AMAPT backbone's arithmetic on the CPU; auto (default): int8 when "
+                        "the weights carry an int8 calibration (spreg calibrate), else float32")
     p.add_argument("--landmarks", nargs="+", metavar="NAME",
                    help="airways to visit in order (default: RMB RUL BronInt RML RLL LMB LUL "
                         "LLL)")

@@ -124,9 +124,10 @@ def make_sim(plan: Plan, *, seed: int = 0, real_time: bool = False,
 
 def make_perceiver(kind: str, plan: Plan, world: SimWorld | None = None, *,
                    model_path: str | os.PathLike | None = None,
-                   roll_views: int = AMAPT_ROLL_VIEWS) -> Perceiver:
+                   roll_views: int = AMAPT_ROLL_VIEWS, precision: str = "auto") -> Perceiver:
     """``"amapt"``: the predictor on ``model_path`` (default: the shipped weights), averaging
-    ``roll_views`` quarter-turned views of each frame; ``"oracle"``: perfect labels from the
+    ``roll_views`` quarter-turned views of each frame, its backbone in ``precision`` (``auto``:
+    int8 when the weights carry a calibration); ``"oracle"``: perfect labels from the
     simulator's truth (needs ``world``)."""
     if kind == "oracle":
         if world is None:
@@ -143,7 +144,8 @@ def make_perceiver(kind: str, plan: Plan, world: SimWorld | None = None, *,
                 f"no AMAPT weights at {path}: train them (spreg dataset, spreg train) and pass "
                 "--model, or use --perceiver oracle in simulation")
         check_weights_fit_plan(path, plan)
-        return AmaptPredictor(path, airways=len(plan.tree), roll_views=roll_views)
+        return AmaptPredictor(path, airways=len(plan.tree), roll_views=roll_views,
+                              precision=precision)
     raise ValueError(f"unknown perceiver {kind!r} (amapt or oracle)")
 
 
@@ -203,6 +205,7 @@ class SurveyConfig:
     perceiver: str = "oracle"
     model_path: str | None = None
     roll_views: int = AMAPT_ROLL_VIEWS
+    precision: str = "auto"  # the AMAPT backbone's: auto, int8 or float32
     landmarks: tuple[str, ...] = DEFAULT_LANDMARKS
     camera_rate_hz: float = 15.0  # one frame per perception: the predictor's >= 15 frames/s
     record_video: bool = True
@@ -265,7 +268,7 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
                    anatomy=anatomy)
     world, dev = sim.world, sim.devices
     perc = perceiver or make_perceiver(cfg.perceiver, plan, world, model_path=cfg.model_path,
-                                       roll_views=cfg.roll_views)
+                                       roll_views=cfg.roll_views, precision=cfg.precision)
     if wrap_perceiver is not None:
         perc = wrap_perceiver(perc, world)
     route = plan_route(plan.tree, cfg.landmarks)

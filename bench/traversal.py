@@ -54,10 +54,11 @@ def _default_plan(work: Path) -> Path:
 
 
 def run_case(plan, anatomy, driver: str, seed: int, out: Path, models: dict,
-             time_limit_s: float = 300.0, roll_views: int = SurveyConfig.roll_views) -> dict:
+             time_limit_s: float = 300.0, roll_views: int = SurveyConfig.roll_views,
+             precision: str = SurveyConfig.precision) -> dict:
     kind = "oracle" if driver == "oracle" else "amapt"
     cfg = SurveyConfig(seed=seed, perceiver=kind, model_path=models.get(driver),
-                       roll_views=roll_views, record_video=False)
+                       roll_views=roll_views, precision=precision, record_video=False)
     cfg = replace(cfg, autopilot=replace(cfg.autopilot, time_limit_s=time_limit_s))
     if kind == "oracle":  # its frames are not looked at: render them small
         cfg = replace(cfg, sim=replace(cfg.sim, camera=CameraModel(64, 64,
@@ -132,6 +133,9 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=300.0, help="per survey, simulated s")
     ap.add_argument("--roll-views", type=int, choices=(1, 2, 4), default=SurveyConfig.roll_views,
                     help="quarter-turned views per frame the AMAPT predictor averages")
+    ap.add_argument("--precision", choices=("auto", "int8", "float32"), default="auto",
+                    help="the AMAPT backbone's arithmetic (auto: int8 when the weights are "
+                         "calibrated)")
     args = ap.parse_args()
     drivers = list(args.drivers)
     if "amapt-nokl" in drivers and not args.model_nokl:
@@ -151,7 +155,7 @@ def main() -> None:
         for seed in range(args.first_case, args.first_case + args.cases):
             for d in drivers:
                 r = run_case(plan, anatomy, d, seed, work, models, args.time_limit,
-                             args.roll_views)
+                             args.roll_views, args.precision)
                 rows.append(r)
                 te = "-" if r["target_error_mm"] is None else f"{r['target_error_mm']:.2f}"
                 print(f"{d:11s} {seed:4d} {r['state']:8s} {r['landmarks_reached']:2d} "

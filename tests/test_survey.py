@@ -113,6 +113,9 @@ def test_the_amapt_perceiver_averages_four_roll_views_unless_told(small_plan, tm
     finally:
         torch.set_num_threads(threads)
     assert AMAPT_ROLL_VIEWS == 4 and default.roll_views == 4 and alone.roll_views == 1
+    assert default.precision == "float32"  # these weights carry no int8 calibration
+    with pytest.raises(ValueError, match="spreg calibrate"):
+        make_perceiver("amapt", plan, model_path=weights, precision="int8")
     frame = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     assert default.forward(frame).position_mm.shape[0] == 4  # one batch of the four views
     assert alone.forward(frame).position_mm.shape[0] == 1
