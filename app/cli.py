@@ -440,7 +440,7 @@ def _add_train_parser(sub) -> None:
                        description="Run frames of DATASET through MODEL's backbone, record the "
                                    "range of every activation and store it in the model file "
                                    "(or in the copy --out), atomically. The predictor then runs "
-                                   "the backbone in int8 on the CPU, 2-4 times faster.")
+                                   "the backbone in int8 on the CPU, 1.5-4 times faster.")
     p.add_argument("model", type=Path, metavar="MODEL", help="model file")
     p.add_argument("dataset", type=Path, metavar="DATASET",
                    help="data set folder written by 'spreg dataset'")

@@ -10,9 +10,9 @@ Speed. The frame is resized to the model's ``image_size`` (the field of view is 
 the outputs in ``cam`` are too) and run under :func:`torch.inference_mode`. On the CPU the
 network runs channels-last (NHWC), which gives the same outputs about 15 % faster, and, when the
 model file carries an int8 calibration (``spreg calibrate``; ``spreg train`` adds one), its
-ResNet backbone runs in 8-bit integers (:mod:`app.pipeline.amapt.quantize`): 2-4 times faster
-than float32 on this project's 2-core machines (AVX2 and AVX-512 VNNI hosts), with F1 and errors
-unchanged to the third digit (``bench/amapt.py --precision int8 float32``). ``precision``
+ResNet backbone runs in 8-bit integers (:mod:`app.pipeline.amapt.quantize`): 1.5-4 times faster
+than float32 on this project's 2-core machines (AVX2 and AVX-512 VNNI hosts), with F1 within
+0.003 and errors within 0.03 mm (``bench/amapt.py --precision int8 float32``). ``precision``
 chooses: ``"auto"`` (int8 when it can), ``"int8"`` or ``"float32"``. ``num_threads`` sets
 torch's intra-op threads, which is a process-wide setting.
 
