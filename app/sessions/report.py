@@ -3,6 +3,8 @@
 Per session (:func:`session_figures`), from its folder alone:
 
 - outcome, landmarks reached, completion time (``session.json``'s summary);
+- what perceived (``extra.perception``: the AMAPT weights, their digest, input size, backbone
+  precision and roll views, or the oracle), :func:`perception_label`;
 - registration RMS and per-point residuals (``registration.json``, ``quality.residuals_mm``);
 - target error: the summary's (the workstation's, simulation only), else the one in
   ``registration.json``, else computed from ``ground_truth.json`` (the simulator's true
@@ -45,7 +47,7 @@ from app.sessions._svg import Series, chart
 from app.sessions.reader import read_session_json
 
 __all__ = ["METRICS", "Report", "SessionFigures", "build_report", "format_metric",
-           "report_html", "session_figures", "side_by_side", "write_report"]
+           "perception_label", "report_html", "session_figures", "side_by_side", "write_report"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,6 +55,7 @@ class SessionFigures:
     """The figures of one session; None where the session does not tell.
 
     ``condition`` is what drove it (the workstation's model, or the survey's perceiver);
+    ``perception`` the perceiver in detail (:func:`perception_label`; "-" when not recorded);
     ``path_t_s``/``path_error_mm`` the true tip's distance to the reference centerline over
     time (simulation only); ``residuals_mm`` DA-ICP's per-point residuals.
     """
@@ -71,6 +74,7 @@ class SessionFigures:
     path_t_s: NDArray[np.float64] | None = None
     path_error_mm: NDArray[np.float64] | None = None
     residuals_mm: NDArray[np.float64] | None = None
+    perception: str = "-"
 
     @property
     def path_error_mean_mm(self) -> float | None:
@@ -108,6 +112,33 @@ def _num(x: object) -> float | None:
     if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
         return None
     return float(x)
+
+
+def perception_label(perception: object) -> str:
+    """One line for a session's ``extra.perception`` (what
+    :func:`app.pipeline.perception.describe_perceiver` recorded): for AMAPT the weights file,
+    the first 8 hex digits of its SHA-256, the backbone, input size, backbone precision and
+    roll views, e.g. ``"amapt_default.pt 1a2b3c4d, resnet18 160 px float32, 4 views"``; the
+    kind for anything else (``"oracle"``); "-" when nothing usable was recorded."""
+    if not isinstance(perception, dict) or not isinstance(perception.get("kind"), str):
+        return "-"
+    if perception["kind"] != "amapt":
+        return perception["kind"]
+    sha = perception.get("model_sha256")
+    size = perception.get("image_size")
+    parts = [str(perception.get("model", "?"))
+             + (f" {sha[:8]}" if isinstance(sha, str) and sha else "")]
+    net = " ".join(str(x) for x in (
+        perception.get("backbone"),
+        (" x ".join(str(v) for v in dict.fromkeys(size)) + " px")
+        if isinstance(size, list) and size else None,
+        perception.get("precision")) if x)
+    if net:
+        parts.append(net)
+    views = perception.get("roll_views")
+    if isinstance(views, int) and not isinstance(views, bool):
+        parts.append(f"{views} view{'s' if views != 1 else ''}")
+    return ", ".join(parts)
 
 
 def _target_error(summary: dict, reg: dict | None, truth: dict | None) -> float | None:
@@ -170,7 +201,8 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
         landmarks_reached=None if landmarks is None else int(landmarks),
         completion_time_s=_num(summary.get("completion_time_s")), rms_mm=rms,
         target_error_mm=_target_error(summary, reg, truth), path_error=path_err,
-        path_t_s=t_s, path_error_mm=err, residuals_mm=residuals)
+        path_t_s=t_s, path_error_mm=err, residuals_mm=residuals,
+        perception=perception_label(extra.get("perception")))
 
 
 def side_by_side(figures: Sequence[SessionFigures]) -> list[tuple[str, ...]]:
@@ -178,6 +210,7 @@ def side_by_side(figures: Sequence[SessionFigures]) -> list[tuple[str, ...]]:
     rows = [("", *(f.session_id for f in figures)),
             ("case", *(f.case_id for f in figures)),
             ("condition", *(f.condition for f in figures)),
+            ("perception", *(f.perception for f in figures)),
             ("outcome", *(f.outcome for f in figures))]
     for attr, label, fmt in METRICS:
         rows.append((label, *(format_metric(getattr(f, attr), fmt) for f in figures)))
@@ -295,9 +328,9 @@ def report_html(report: Report, *, title: str = "SpReg session report",
     """The report as one self-contained HTML page (tables, inline SVG plots)."""
     when = (generated or datetime.now(UTC)).isoformat(timespec="seconds")
     figs = report.figures
-    table1 = [("session", "case", "condition", "outcome",
+    table1 = [("session", "case", "condition", "perception", "outcome",
                *(label for _, label, _ in METRICS))]
-    table1 += [(f.session_id, f.case_id, f.condition, f.outcome,
+    table1 += [(f.session_id, f.case_id, f.condition, f.perception, f.outcome,
                 *(format_metric(getattr(f, a), fmt) for a, _, fmt in METRICS)) for f in figs]
     table2 = [("figure", "mean", "SD", "n")]
     table2 += [(label, format_metric(report.means[a][0], ".2f"),

@@ -15,6 +15,7 @@ from app.sessions import SessionError, write_result
 from app.sessions._svg import Series, chart, nice_ticks
 from app.sessions.report import (
     build_report,
+    perception_label,
     report_html,
     session_figures,
     side_by_side,
@@ -179,3 +180,33 @@ def test_reference_only_for_its_plan(tmp_path):
     same = session_figures(folder, reference=tree, reference_plan_id="plan-3")
     other = session_figures(folder, reference=tree, reference_plan_id="another CT")
     assert same.path_error.mean_mm == pytest.approx(2.0) and other.path_error is None
+
+
+AMAPT_PERCEPTION = {"kind": "amapt", "model": "amapt_default.pt", "model_sha256": "0123abcd" * 8,
+                    "backbone": "resnet18", "image_size": [160, 160], "precision": "int8",
+                    "roll_views": 4, "threshold": 0.5}
+
+
+def test_perception_label_names_the_weights_and_how_they_ran():
+    assert perception_label(AMAPT_PERCEPTION) == (
+        "amapt_default.pt 0123abcd, resnet18 160 px int8, 4 views")
+    assert perception_label({**AMAPT_PERCEPTION, "image_size": [160, 192],
+                             "roll_views": 1}) == (
+        "amapt_default.pt 0123abcd, resnet18 160 x 192 px int8, 1 view")
+    assert perception_label({"kind": "oracle", "label_size_px": 224}) == "oracle"
+    for unusable in (None, "amapt", {}, {"kind": 3}):
+        assert perception_label(unusable) == "-"
+
+
+def test_sessions_show_what_perceived_in_the_table_and_the_html(tmp_path):
+    folder = make_session(tmp_path / "a", model="amapt", seed=1, rms=1.0, offset_mm=1.0)
+    meta = json.loads((folder / "session.json").read_text())
+    meta["extra"]["perception"] = AMAPT_PERCEPTION
+    (folder / "session.json").write_text(json.dumps(meta))
+    old = make_session(tmp_path / "b", model="oracle", seed=1, rms=1.0, offset_mm=1.0)
+    a, b = session_figures(folder), session_figures(old)
+    assert a.perception.startswith("amapt_default.pt 0123abcd") and b.perception == "-"
+    rows = {r[0]: r[1:] for r in side_by_side([a, b])}
+    assert rows["perception"] == (a.perception, "-")
+    html = report_html(build_report([folder, old]))
+    assert "<th>perception</th>" in html and "resnet18 160 px int8, 4 views" in html

@@ -51,6 +51,7 @@ __all__ = [
     "ModelFileError",
     "average_models",
     "load_model",
+    "load_model_and_calibration",
     "preprocess",
     "read_int8_calibration",
     "read_model_config",
@@ -292,7 +293,10 @@ def _read_payload(path: str | os.PathLike) -> tuple[Path, dict]:
 
 def read_model_config(path: str | os.PathLike) -> AmaptConfig:
     """The :class:`AmaptConfig` stored in a model file."""
-    p, payload = _read_payload(path)
+    return _config_in(*_read_payload(path))
+
+
+def _config_in(p: Path, payload: dict) -> AmaptConfig:
     try:
         return AmaptConfig.from_json(payload["config"])
     except (KeyError, TypeError, ValueError) as exc:
@@ -335,7 +339,10 @@ def average_models(paths: list[str | os.PathLike], weights: list[float] | None =
 def read_int8_calibration(path: str | os.PathLike) -> dict[str, torch.Tensor] | None:
     """The backbone's int8 calibration stored in a model file
     (:func:`~app.pipeline.amapt.quantize.calibrate`), or None when it has none."""
-    p, payload = _read_payload(path)
+    return _calibration_in(*_read_payload(path))
+
+
+def _calibration_in(p: Path, payload: dict) -> dict[str, torch.Tensor] | None:
     state = payload.get("int8_calibration")
     if state is None:
         return None
@@ -372,8 +379,20 @@ def read_model_tree(path: str | os.PathLike) -> dict | None:
 
 def load_model(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> AmaptModel:
     """Rebuild the model saved by :func:`save_model` (float32, eval mode, on ``device``)."""
+    return load_model_and_calibration(path, device=device)[0]
+
+
+def load_model_and_calibration(path: str | os.PathLike, *, device: torch.device | str = "cpu",
+                               calibration: bool = True
+                               ) -> tuple[AmaptModel, dict[str, torch.Tensor] | None]:
+    """:func:`load_model` and, when ``calibration``, :func:`read_int8_calibration` (else None)
+    from one read of the file."""
     p, payload = _read_payload(path)
-    config = read_model_config(p)
+    return _model_in(p, payload, device), _calibration_in(p, payload) if calibration else None
+
+
+def _model_in(p: Path, payload: dict, device: torch.device | str) -> AmaptModel:
+    config = _config_in(p, payload)
     model = AmaptModel.from_config(config)
     state = payload.get("state_dict")
     if not isinstance(state, dict):

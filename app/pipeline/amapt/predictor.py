@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from app.pipeline.amapt.model import AmaptOutput, load_model, preprocess, read_int8_calibration
+from app.pipeline.amapt.model import AmaptOutput, load_model_and_calibration, preprocess
 from app.pipeline.amapt.quantize import CalibrationError, int8_backbone
 from app.pipeline.perception import AirwayPrediction, steering_angles
 
@@ -171,13 +171,14 @@ class AmaptPredictor:
             torch.set_num_threads(int(num_threads or os.cpu_count() or 1))
         elif num_threads:
             torch.set_num_threads(int(num_threads))
-        self.model = load_model(model_path, device=self.device)
+        self.model, calibration = load_model_and_calibration(
+            model_path, device=self.device, calibration=precision != "float32")
+        self.model_path = Path(model_path)
         # NHWC on the CPU: the same outputs, about 15 % faster here (oneDNN's convolutions)
         self._memory_format = (torch.channels_last if self.device.type == "cpu"
                                else torch.contiguous_format)
         self.model = self.model.to(memory_format=self._memory_format)
-        self.model_path = Path(model_path)
-        self.precision = self._backbone_precision(precision)
+        self.precision = self._backbone_precision(precision, calibration)
         self.threshold = float(threshold)
         self.airways = None if airways is None else min(int(airways), self.model.max_airways)
         h, w = self.model.config.image_size
@@ -186,11 +187,11 @@ class AmaptPredictor:
         self.roll_views = int(roll_views)
         self.last_output: AmaptOutput | None = None
 
-    def _backbone_precision(self, wanted: str) -> str:
-        """Put the int8 backbone in when ``wanted`` allows it; returns the precision in use."""
+    def _backbone_precision(self, wanted: str, state: dict | None) -> str:
+        """Put the int8 backbone (calibration ``state``) in when ``wanted`` allows it; returns
+        the precision in use."""
         if wanted == "float32":
             return "float32"
-        state = read_int8_calibration(self.model_path)
         if wanted == "auto" and (state is None or self.device.type != "cpu"):
             return "float32"
         if self.device.type != "cpu":

@@ -14,7 +14,9 @@ import torch
 
 from app.pipeline.amapt.model import (
     AmaptModel,
+    ModelFileError,
     load_model,
+    load_model_and_calibration,
     preprocess,
     read_int8_calibration,
     read_model_tree,
@@ -152,6 +154,22 @@ def test_a_calibration_that_does_not_fit_stops_int8_not_the_predictor(calibrated
             pred = AmaptPredictor(bad, num_threads=threads)
         assert pred.precision == "float32", why
         assert any("int8 inference unavailable" in str(w.message) for w in caught), why
+
+
+def test_one_read_gives_the_weights_and_the_calibration(calibrated, tmp_path, threads):
+    model, state = load_model_and_calibration(calibrated)
+    want = load_model(calibrated).state_dict()
+    assert all(torch.equal(model.state_dict()[k], want[k]) for k in want)
+    assert state.keys() == read_int8_calibration(calibrated).keys()
+    assert load_model_and_calibration(calibrated, calibration=False)[1] is None
+    # a malformed calibration field is an error where it is used, not for float32 inference
+    payload = torch.load(calibrated, weights_only=True)
+    payload["int8_calibration"] = {"x": "not a tensor"}
+    torch.save(payload, tmp_path / "odd.pt")
+    with pytest.raises(ModelFileError, match="int8_calibration"):
+        AmaptPredictor(tmp_path / "odd.pt", num_threads=threads)
+    assert AmaptPredictor(tmp_path / "odd.pt", num_threads=threads,
+                          precision="float32").precision == "float32"
 
 
 def test_calibration_frames_are_spread_over_the_pool():
