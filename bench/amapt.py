@@ -37,9 +37,10 @@ then those of the whole batch.
 default, is int8 when the model file has an int8 calibration, see ``spreg calibrate``); the
 ``prec`` column says which ran.
 
-``--breakdown`` adds where the first model's errors are (with its last ``--roll-views``
-count): per airway the positives, true and false positives and false negatives of isVis
-and subVis, and isVis recall by the true reference point's distance.
+``--breakdown`` adds where the first model's errors are (in its last run: the last
+``--precision`` with the last ``--roll-views`` count): per airway the positives, true and
+false positives and false negatives of isVis and subVis, and isVis recall by the true
+reference point's distance.
 
 ``--turn-fraction F`` makes that share of the held-out poses turn poses (near a bifurcation,
 looking part of the way into a child, as while the robot turns into it); the default 0 keeps
@@ -273,7 +274,7 @@ def error_breakdown(p_vis: np.ndarray, p_sub: np.ndarray, data: dict, names: dic
 
 
 def print_breakdown(b: dict) -> None:
-    print("errors of the first model (its last roll-view count):")
+    print("errors of the first model (its last precision and roll-view count):")
     has_inside = any("is_vis_inside" in r for r in b["per_airway"])
     print("  airway           isVis pos   tp   fp   fn | subVis pos   tp   fp   fn"
           + (" | from inside pos   tp" if has_inside else ""))
@@ -403,9 +404,10 @@ def main() -> None:
     first_pred: dict = {}
     runs = [(name, path, prec, views) for name, path in models.items()
             for prec in args.precision for views in args.roll_views]
+    first = runs[0][0]  # the breakdown is of the first model's last run (views, precision)
     rows = [{"variant": name, **evaluate(Path(path), data, views,
-                                         first_pred if k == 0 else None, prec)}
-            for k, (name, path, prec, views) in enumerate(runs)]
+                                         first_pred if name == first else None, prec)}
+            for name, path, prec, views in runs]
     print(f"CPU: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (fps is this "
           "machine's, shared)")
     print(" ".join(f"{h:>{len(fmt.format(rows[0][c]))}}" for h, (c, fmt) in
