@@ -81,6 +81,7 @@ class DriveView:
     n_em_samples: int
     reason: str | None
     speed: float
+    real_time_factor: float | None = None  # the simulated world's pace (see SimBackend)
 
 
 @dataclass(frozen=True)
@@ -554,7 +555,9 @@ class Workflow:
             "outcome": state, "completion_time_s": float(st.elapsed_s),
             "landmarks_reached": len(st.landmarks_reached),
             "landmarks": list(st.landmarks_reached),
-            "landmarks_skipped": list(st.landmarks_skipped), "n_em_samples": len(traj)})
+            "landmarks_skipped": list(st.landmarks_skipped), "n_em_samples": len(traj),
+            **({} if view.real_time_factor is None
+               else {"real_time_factor": round(view.real_time_factor, 3)})})
         if self._recorder is not None:
             self._recorder.set_summary(**self._outcome[2])
         truth_doc = dev.ground_truth() if dev is not None else None
@@ -890,9 +893,11 @@ class Workflow:
 
     # ------------------------------------------------------------------ snapshot
     def _drive_view(self, st: Any) -> DriveView:
+        dev = self._devices
         return DriveView(str(st.state), str(st.mode), str(st.target_name),
                          tuple(st.landmarks_reached), float(st.progress), float(st.elapsed_s),
-                         int(st.n_em_samples), st.reason, self._speed)
+                         int(st.n_em_samples), st.reason, self._speed,
+                         None if dev is None else dev.real_time_factor())
 
     def _registration_view(self) -> RegistrationView | None:
         r = self._registration

@@ -34,6 +34,7 @@ __all__ = [
     "AutopilotLike",
     "Backend",
     "DeviceSet",
+    "PACE_HZ",
     "TRAIN_KIND",
     "SimBackend",
 ]
@@ -63,6 +64,10 @@ class AutopilotLike(Protocol):
     def trajectory(self) -> list[TrackerSample]: ...
 
 
+#: How often the simulated world lets the autopilot see it, at least (per simulated second):
+#: the rate the benchmarks' stepped surveys perceive at (``SurveyConfig.camera_rate_hz``).
+PACE_HZ = 15.0
+
 @dataclass
 class DeviceSet:
     """The devices of one drive, and how to close them.
@@ -71,7 +76,9 @@ class DeviceSet:
     ``ground_truth`` the simulator's truth as ``ground_truth.json`` (see
     :func:`app.survey.run_survey`) or None; ``truth_tip_path`` the true tip so far as
     (times s, (N, 3) positions in ``ct`` mm), or None on a patient. ``tip_T_cam`` is the
-    camera calibration used for the virtual view.
+    camera calibration used for the virtual view. ``real_time_factor`` is the simulated
+    world's seconds per wall second over the wall-clock speed (below 1 when it waited for
+    perception; None for real devices).
     """
 
     camera: Any
@@ -83,6 +90,7 @@ class DeviceSet:
     truth_em_T_ct: Callable[[], NDArray[np.float64] | None] = lambda: None
     ground_truth: Callable[[], dict | None] = lambda: None
     truth_tip_path: Callable[[], tuple[NDArray, NDArray] | None] = lambda: None
+    real_time_factor: Callable[[], float | None] = lambda: None
 
 
 class Backend(Protocol):
@@ -110,6 +118,12 @@ class SimBackend:
     """The simulated patient, robot, tracker and camera (see the module docstring).
 
     ``speed`` > 1 runs the simulated world faster than the wall clock (a quicker demo).
+    ``pace_hz`` (default 15, the rate the benchmarks' surveys perceive at) keeps the world from
+    running more than ``1 / pace_hz`` ahead of the newest frame the autopilot has read: on a
+    machine too busy to perceive that often (the 2-core machine with the browser on it) the
+    simulated world slows down rather than the robot driving on stale views; the autopilot
+    runs on the world's clock, so its watchdog, time limit and completion time are in
+    simulated seconds. None: the world follows the wall clock whatever the perceiver does.
     The model choice :data:`TRAIN_KIND` trains AMAPT for the loaded patient
     (:func:`app.pipeline.amapt.patient.train_for_patient`, settings ``training``) into a new
     folder under ``models_root``, starting from the shipped weights when they are of the same
@@ -120,12 +134,16 @@ class SimBackend:
 
     def __init__(self, weights: Path = DEFAULT_WEIGHTS, *, camera_rate_hz: float = 25.0,
                  camera_px: int = 160, models_root: Path | None = None,
-                 training: PatientTrainingConfig | None = None) -> None:
+                 training: PatientTrainingConfig | None = None,
+                 pace_hz: float | None = PACE_HZ) -> None:
         # 160 px: the predictor's input; 25 Hz keeps the live views above 15 frames/s on a
         # 2-core machine that also runs the browser (224 px at 20 Hz fell behind real time)
         self.weights = Path(weights)
         self.camera_rate_hz = float(camera_rate_hz)
         self.camera_px = int(camera_px)
+        if pace_hz is not None and not pace_hz > 0:
+            raise ValueError(f"pace_hz must be positive or None, got {pace_hz}")
+        self.pace_hz = pace_hz
         self.models_root = Path(models_root) if models_root is not None else (
             cache_root() / "models")
         self.training = training or PatientTrainingConfig()
@@ -242,8 +260,8 @@ class SimBackend:
         camera = CameraModel(self.camera_px, self.camera_px, CameraModel().fov_rad)
         sim = make_sim(plan, seed=seed, real_time=False,
                        config=SimConfig(camera_rate_hz=self.camera_rate_hz, camera=camera))
-        sim.driver = RealTimeDriver(sim.world, speed=float(speed))
-        sim.driver.start()
+        sim.driver = driver = RealTimeDriver(sim.world, speed=float(speed), pace_hz=self.pace_hz)
+        driver.start()
         world = sim.world
         dev = sim.devices
 
@@ -255,7 +273,8 @@ class SimBackend:
                          world=world, close=sim.close,
                          truth_em_T_ct=lambda: world.ground_truth().em_T_ct,
                          ground_truth=lambda: _ground_truth_doc(sim, plan),
-                         truth_tip_path=tip_path)
+                         truth_tip_path=tip_path,
+                         real_time_factor=lambda: driver.real_time_factor)
 
     def make_perceiver(self, kind: str, prepared: Any, plan: Plan, devices: DeviceSet
                        ) -> Perceiver:
@@ -269,8 +288,9 @@ class SimBackend:
                        perceiver: Perceiver, recorder: Any) -> AutopilotLike:
         from app.autopilot import Autopilot
 
+        world = devices.world  # the simulated clock: see pace_hz in the class docstring
         return Autopilot(devices.camera, devices.tracker, devices.robot, plan.tree, route,
-                         perceiver, recorder=recorder)
+                         perceiver, recorder=recorder, clock=lambda: world.t_s)
 
     def register(self, samples: Sequence[TrackerSample], plan: Plan) -> RegistrationResult:
         from app.survey import register_samples

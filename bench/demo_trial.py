@@ -77,15 +77,20 @@ def main() -> None:
                 see("branches (generations")
                 mark("planned")
                 press("Prepare model")
-                see("perceiver")
+                # the note once the perceiver is ready: the AMAPT backbone's precision (the
+                # shipped weights), or the oracle's (where no weights are shipped)
+                page.get_by_text(re.compile("backbone runs|oracle perceiver drives")
+                                 ).first.wait_for()
                 mark("model ready")
                 press("Start traversal")
                 mark("traversal started")
                 page.get_by_role("tab", name="Views").first.click()  # watch it, as a user would
-                end = time.monotonic() + 300
-                while time.monotonic() < end and "every landmark reached" not in page.content():
-                    time.sleep(2)
-                mark("survey ended")
+                # the survey's end in the Drive step's status: complete, landmarks given up, or
+                # aborted (on a machine too busy to perceive at 15 Hz the simulated world waits
+                # for perception, so this takes longer than the survey's simulated time)
+                ended = page.get_by_text(re.compile(r"(done|stopped|aborted) after \d+ s")).first
+                ended.wait_for(state="attached", timeout=1_200_000)  # in the hidden tab
+                mark("survey ended: " + ended.text_content().split("\n")[0])
                 page.get_by_role("tab", name="Procedure").first.click()
                 press("Register (DA-ICP)")
                 see("confidence")

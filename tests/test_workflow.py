@@ -7,6 +7,7 @@ survey along the plan's route (placed by a known ``em_T_ct``); registration is t
 from __future__ import annotations
 
 import io
+import json
 import signal
 import socket
 import threading
@@ -150,6 +151,51 @@ def test_real_planning_reports_progress_and_can_be_cancelled(tmp_path, phantom_d
     assert v.status is StepStatus.IDLE and "cancelled" in v.message
     with pytest.raises(WorkflowError, match="Plan is not done"):
         wf.start_model(OP)
+
+
+def _slow_oracle(backend, monkeypatch, seen: list, delay_s: float) -> None:
+    """The backend's oracle, taking ``delay_s`` of wall time per frame (a busy machine's
+    network); ``seen`` gets the time stamp of each frame it perceives."""
+    make = backend.make_perceiver
+
+    class Slow:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def predict(self, image, t_s, frame_index):
+            seen.append(t_s)
+            time.sleep(delay_s)
+            return self.inner.predict(image, t_s, frame_index)
+
+    monkeypatch.setattr(backend, "make_perceiver", lambda *a: Slow(make(*a)))
+
+
+@pytest.mark.parametrize("paced", [True, False])
+def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, fast_plan,
+                                                        monkeypatch, paced):
+    from app.workflow_backend import PACE_HZ, SimBackend
+
+    backend = SimBackend(tmp_path / "absent.pt", pace_hz=PACE_HZ if paced else None)
+    seen: list[float] = []
+    _slow_oracle(backend, monkeypatch, seen, delay_s=0.3)  # 3 frames/s: too slow for 15 Hz
+    wf = _wf(tmp_path, phantom_dir, backend)
+    _to_model(wf, phantom_dir)
+    assert wf.start_drive(OP)
+    time.sleep(4.0)
+    drive = wf.snapshot().drive
+    wf.stop_drive(OP)
+    _wait(wf, Step.DRIVE, StepStatus.DONE, StepStatus.FAILED)
+    gaps = np.diff(seen[1:])  # simulated seconds between the frames it perceived
+    assert len(gaps) >= 5
+    (events,) = (tmp_path / "sessions").glob("*/events.jsonl")
+    kinds = [json.loads(line)["kind"] for line in events.read_text().splitlines()]
+    if paced:  # the world never ran more than 1/15 s past what the autopilot saw: no stop
+        assert "watchdog" not in kinds and drive.state == "running", (kinds, drive)
+        assert gaps.max() <= 1.0 / PACE_HZ + 1e-6
+        assert drive.real_time_factor < 0.5 and drive.elapsed_s < 2.0
+    else:  # the world ran on while the network was busy: the watchdog stopped the robot
+        assert "watchdog" in kinds, kinds
+        assert gaps.max() > 0.25
 
 
 def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir, fast_plan):

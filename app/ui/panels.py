@@ -21,11 +21,18 @@ import numpy as np
 import viser
 
 from app.devices.base import RobotCommand
-from app.workflow import Step, StepStatus, Workflow, WorkflowError, WorkflowSnapshot
+from app.workflow import (
+    DriveView,
+    Step,
+    StepStatus,
+    Workflow,
+    WorkflowError,
+    WorkflowSnapshot,
+)
 from app.workflow_backend import TRAIN_KIND
 from app.workflow_export import FORMATS
 
-__all__ = ["ProcedurePanel"]
+__all__ = ["ProcedurePanel", "drive_markdown", "step_markdown"]
 
 log = logging.getLogger(__name__)
 
@@ -278,14 +285,26 @@ class ProcedurePanel:
         shown = snap.model_kind or snap.model_choices[0]  # the one the snapshot's note is of
         self.model_md.content = (snap.model_note if chosen == shown
                                  else self.workflow.backend.model_note(chosen))
-        d = snap.drive
-        self.drive_md.content = "" if d is None else (
-            f"State **{d.state}** ({d.mode}), toward {d.target_name}; {d.elapsed_s:.0f} s, "
-            f"{d.n_em_samples} EM samples, landmarks reached: "
-            f"{', '.join(d.landmarks_reached) or 'none'}"
-            + (f"\n\nReason: {d.reason}" if d.reason else ""))
+        self.drive_md.content = drive_markdown(snap.drive)
         self.reg_md.content = _registration_markdown(snap)
         self.export_md.content = "\n".join(f"- {e}" for e in snap.exports)
+
+
+def drive_markdown(d: DriveView | None) -> str:
+    """The Drive step's state line: state, mode, target, time, EM samples, landmarks; the pace
+    of a simulated world that waits for perception; the reason of a stop."""
+    if d is None:
+        return ""
+    text = (f"State **{d.state}** ({d.mode}), toward {d.target_name}; {d.elapsed_s:.0f} s, "
+            f"{d.n_em_samples} EM samples, landmarks reached: "
+            f"{', '.join(d.landmarks_reached) or 'none'}")
+    if d.real_time_factor is not None and d.real_time_factor < 0.9:
+        text += (f"\n\nThe simulated world runs at {d.real_time_factor * d.speed:.2f} x real "
+                 f"time (asked: {d.speed:g} x): it waits for perception, which this machine "
+                 "cannot run as often as the drive needs (times are simulated seconds)")
+    if d.reason:
+        text += f"\n\nReason: {d.reason}"
+    return text
 
 
 def _registration_markdown(snap: WorkflowSnapshot) -> str:

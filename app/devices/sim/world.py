@@ -2,7 +2,12 @@
 
 ``SimWorld.step()`` advances by ``dt_s`` (default 10 ms); the tracker samples at its rate and the
 camera renders at its rate on that clock, so the same code runs as fast as possible (benchmarks,
-``spreg traverse``) or paced in real time by :class:`RealTimeDriver` (the UI). Two doors lead out:
+``spreg traverse``) or paced in real time by :class:`RealTimeDriver` (the UI). A real-time
+driver with ``pace_hz`` also waits for the traversal: the world runs at most ``1 / pace_hz``
+ahead of the newest camera frame the traversal has read, so a perceiver slower than that rate
+(a busy or small machine) slows the simulated world instead of driving the robot blind, and a
+drive on the page sees the world as often as the benchmarks' stepped surveys do. Two doors
+lead out:
 
 - :meth:`SimWorld.devices` gives what the traversal may use: a camera, a tracker and a robot,
   behind the protocols of :mod:`app.devices.base`, which expose no hidden truth;
@@ -112,6 +117,7 @@ class SimWorld:
         self._em_buffer: deque[TrackerSample] = deque(maxlen=100_000)
         self._frames: deque[CameraFrame] = deque(maxlen=4)
         self._frame_index = 0
+        self._read_t = 0.0  # the time of the newest frame the traversal has read
         self._times = [0.0]
         self._path = [self._robot.tip_position_ct]
         self._last_tip = self._robot.tip_position_ct
@@ -120,6 +126,12 @@ class SimWorld:
     @property
     def t_s(self) -> float:
         return self._t
+
+    @property
+    def frame_read_t_s(self) -> float:
+        """Time stamp of the newest camera frame the traversal has read (0 before the first):
+        what a paced :class:`RealTimeDriver` waits on."""
+        return self._read_t
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` fixed steps.
@@ -202,8 +214,10 @@ class _SimCamera:
         frames = self.__world._frames
         if not frames or frames[-1].index == self.__last:
             return None
-        self.__last = frames[-1].index
-        return frames[-1]
+        frame = frames[-1]
+        self.__last = frame.index
+        self.__world._read_t = frame.t_s
+        return frame
 
     def stop(self) -> None: ...
 
@@ -259,20 +273,28 @@ class RealTimeDriver:
     """Steps a :class:`SimWorld` on a background thread so that its clock follows wall time.
 
     ``speed`` 1 is real time (the UI); a driver that falls behind catches up by at most
-    ``max_catch_up_s`` at once and counts the time it dropped in :attr:`dropped_s`. ``clock`` and
-    ``sleep`` are injectable (tests).
+    ``max_catch_up_s`` at once and counts the time it dropped in :attr:`dropped_s`. With
+    ``pace_hz`` it also never runs the world more than ``1 / pace_hz`` past the newest camera
+    frame the traversal has read (:attr:`SimWorld.frame_read_t_s`); the simulated time it held
+    back for that is :attr:`waited_s`, and :attr:`real_time_factor` is the share of wall time
+    x ``speed`` the world kept. ``clock`` and ``sleep`` are injectable (tests).
     """
 
     def __init__(self, world: SimWorld, *, speed: float = 1.0, max_catch_up_s: float = 0.25,
-                 clock=None, sleep=None) -> None:
+                 pace_hz: float | None = None, clock=None, sleep=None) -> None:
         import time
 
         if speed <= 0:
             raise ValueError(f"speed must be positive, got {speed}")
+        if pace_hz is not None and not pace_hz > 0:
+            raise ValueError(f"pace_hz must be positive, got {pace_hz}")
         self.world = world
         self.speed = speed
         self.max_catch_up_s = max_catch_up_s
+        self.pace_hz = pace_hz
         self.dropped_s = 0.0
+        self.waited_s = 0.0
+        self._run_from: tuple[float, float] | None = None  # (wall, sim) when start() ran
         self._clock = clock or time.monotonic
         self._sleep = sleep or time.sleep
         self._stop = threading.Event()
@@ -286,6 +308,11 @@ class RealTimeDriver:
         if behind > self.max_catch_up_s:
             self.dropped_s += behind - self.max_catch_up_s
             behind = self.max_catch_up_s
+        if self.pace_hz is not None:  # not past what the traversal has seen
+            room = max(0.0, self.world.frame_read_t_s + 1.0 / self.pace_hz - self.world.t_s)
+            if behind > room:
+                self.waited_s += behind - room
+                behind = room
         n = int(behind / dt + 1e-9)
         if n > 0:
             self.world.step(n)
@@ -297,13 +324,23 @@ class RealTimeDriver:
             raise RuntimeError("the driver is already running")
         self._stop.clear()
         wall0, sim0 = self._clock(), self.world.t_s
+        self._run_from = (wall0, sim0)
 
         def run() -> None:
             while not self._stop.is_set():
-                self.tick(wall0 + self.dropped_s / self.speed, sim0)
+                self.tick(wall0 + (self.dropped_s + self.waited_s) / self.speed, sim0)
 
         self._thread = threading.Thread(target=run, name="spreg-sim", daemon=True)
         self._thread.start()
+
+    @property
+    def real_time_factor(self) -> float | None:
+        """Simulated seconds per wall second x ``speed`` since :meth:`start` (1: the world kept
+        up; less: it dropped time or waited for the traversal); None before it ran."""
+        if self._run_from is None:
+            return None
+        wall = (self._clock() - self._run_from[0]) * self.speed
+        return None if wall <= 0 else (self.world.t_s - self._run_from[1]) / wall
 
     def stop(self) -> None:
         self._stop.set()

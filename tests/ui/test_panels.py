@@ -1,0 +1,28 @@
+"""The Procedure panel's text (no browser): the Drive step's state line."""
+
+from __future__ import annotations
+
+from app.ui.panels import drive_markdown
+from app.workflow import DriveView
+
+
+def _drive(**kw) -> DriveView:
+    base = dict(state="running", mode="advance", target_name="RUL",
+                landmarks_reached=("Carina", "RMB"), progress=0.2, elapsed_s=12.4,
+                n_em_samples=248, reason=None, speed=1.0, real_time_factor=None)
+    return DriveView(**{**base, **kw})
+
+
+def test_the_drive_line_says_where_it_is_and_what_it_reached():
+    assert drive_markdown(None) == ""
+    text = drive_markdown(_drive())
+    assert text.startswith("State **running** (advance), toward RUL; 12 s, 248 EM samples")
+    assert text.endswith("landmarks reached: Carina, RMB")
+    assert "Reason: watchdog" in drive_markdown(_drive(state="stopped", reason="watchdog: x"))
+
+
+def test_a_world_that_waits_for_perception_says_its_pace():
+    assert "real time" not in drive_markdown(_drive(real_time_factor=0.97))  # kept up
+    slow = drive_markdown(_drive(real_time_factor=0.1, speed=2.0))
+    assert "runs at 0.20 x real time (asked: 2 x)" in slow
+    assert "simulated seconds" in slow
