@@ -524,7 +524,7 @@ class Workflow:
                                            "model": self._model_kind, "speed": self._speed,
                                            "route": self._route.describe(),
                                            "perception": describe_perceiver(perceiver)})
-        rec = SessionRecorder(folder, meta, index=self.index)
+        rec = SessionRecorder(folder, meta, index=self.index, clock=dev.clock)
         ap = self.backend.make_autopilot(dev, plan, self._route, perceiver, rec)
         with self._lock:
             self._recorder, self._session_folder, self._autopilot = rec, folder, ap

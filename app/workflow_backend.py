@@ -78,7 +78,8 @@ class DeviceSet:
     (times s, (N, 3) positions in ``ct`` mm), or None on a patient. ``tip_T_cam`` is the
     camera calibration used for the virtual view. ``real_time_factor`` is the simulated
     world's seconds per wall second over the wall-clock speed (below 1 when it waited for
-    perception; None for real devices).
+    perception; None for real devices). ``clock`` is the drive's clock, for the autopilot and
+    the session's events: the simulated world's for the simulator, else the monotonic one.
     """
 
     camera: Any
@@ -91,6 +92,7 @@ class DeviceSet:
     ground_truth: Callable[[], dict | None] = lambda: None
     truth_tip_path: Callable[[], tuple[NDArray, NDArray] | None] = lambda: None
     real_time_factor: Callable[[], float | None] = lambda: None
+    clock: Callable[[], float] = time.monotonic
 
 
 class Backend(Protocol):
@@ -119,11 +121,13 @@ class SimBackend:
 
     ``speed`` > 1 runs the simulated world faster than the wall clock (a quicker demo).
     ``pace_hz`` (default 15, the rate the benchmarks' surveys perceive at) keeps the world from
-    running more than ``1 / pace_hz`` ahead of the newest frame the autopilot has read: on a
+    running more than ``1 / pace_hz`` past the moment the autopilot last took a frame: on a
     machine too busy to perceive that often (the 2-core machine with the browser on it) the
-    simulated world slows down rather than the robot driving on stale views; the autopilot
-    runs on the world's clock, so its watchdog, time limit and completion time are in
-    simulated seconds. None: the world follows the wall clock whatever the perceiver does.
+    simulated world slows down rather than the robot driving on stale views. The autopilot
+    and the session run on the world's clock (``DeviceSet.clock``), so the watchdog, the time
+    limit, completion times and event times are simulated seconds; a perceiver that returns
+    nothing for 5 s of wall time no longer holds the world, and the watchdog stops the robot.
+    None: the world follows the wall clock whatever the perceiver does.
     The model choice :data:`TRAIN_KIND` trains AMAPT for the loaded patient
     (:func:`app.pipeline.amapt.patient.train_for_patient`, settings ``training``) into a new
     folder under ``models_root``, starting from the shipped weights when they are of the same
@@ -274,7 +278,8 @@ class SimBackend:
                          truth_em_T_ct=lambda: world.ground_truth().em_T_ct,
                          ground_truth=lambda: _ground_truth_doc(sim, plan),
                          truth_tip_path=tip_path,
-                         real_time_factor=lambda: driver.real_time_factor)
+                         real_time_factor=lambda: driver.real_time_factor,
+                         clock=lambda: world.t_s)
 
     def make_perceiver(self, kind: str, prepared: Any, plan: Plan, devices: DeviceSet
                        ) -> Perceiver:
@@ -288,9 +293,8 @@ class SimBackend:
                        perceiver: Perceiver, recorder: Any) -> AutopilotLike:
         from app.autopilot import Autopilot
 
-        world = devices.world  # the simulated clock: see pace_hz in the class docstring
         return Autopilot(devices.camera, devices.tracker, devices.robot, plan.tree, route,
-                         perceiver, recorder=recorder, clock=lambda: world.t_s)
+                         perceiver, recorder=recorder, clock=devices.clock)  # see pace_hz
 
     def register(self, samples: Sequence[TrackerSample], plan: Plan) -> RegistrationResult:
         from app.survey import register_samples

@@ -77,9 +77,9 @@ def main() -> None:
                 see("branches (generations")
                 mark("planned")
                 press("Prepare model")
-                # the note once the perceiver is ready: the AMAPT backbone's precision (the
-                # shipped weights), or the oracle's (where no weights are shipped)
-                page.get_by_text(re.compile("backbone runs|oracle perceiver drives")
+                # the Model step done, its message the note of the perceiver prepared: the
+                # shipped AMAPT weights, or the oracle where none are shipped
+                page.get_by_text(re.compile("done — (AMAPT|No trained|the simulator's oracle)")
                                  ).first.wait_for()
                 mark("model ready")
                 press("Start traversal")

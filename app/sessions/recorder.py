@@ -365,7 +365,8 @@ class SessionRecorder:
             "flush_interval_s": self.flush_interval_s,
             "units": {"length": "mm", "angle": "rad", "time": "s",
                       "em_pose": "em_T_tip (position of the tip sensor in em, quaternion wxyz)"},
-            "clock": "every t is the timestamp of its source (monotonic seconds)",
+            "clock": "every t is the timestamp of its source (monotonic seconds; in "
+                     "simulation the simulated world's seconds)",
             "counts": {"em": self._em.count, "robot": self._robot.count,
                        "predictions": self._pred.count, "events": self._events.count,
                        "frames": self._frames.count,

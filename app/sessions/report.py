@@ -126,11 +126,12 @@ def perception_label(perception: object) -> str:
         return perception["kind"]
     sha = perception.get("model_sha256")
     size = perception.get("image_size")
-    parts = [str(perception.get("model", "?"))
+    model = perception.get("model")
+    parts = [(model if isinstance(model, str) and model else "?")
              + (f" {sha[:8]}" if isinstance(sha, str) and sha else "")]
     net = " ".join(str(x) for x in (
-        perception.get("backbone"),
-        (" x ".join(str(v) for v in dict.fromkeys(size)) + " px")
+        perception.get("backbone"),  # the input size as width x height
+        (" x ".join(str(v) for v in dict.fromkeys(reversed(size))) + " px")
         if isinstance(size, list) and size else None,
         perception.get("precision")) if x)
     if net:

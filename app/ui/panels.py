@@ -300,8 +300,9 @@ def drive_markdown(d: DriveView | None) -> str:
             f"{', '.join(d.landmarks_reached) or 'none'}")
     if d.real_time_factor is not None and d.real_time_factor < 0.9:
         text += (f"\n\nThe simulated world runs at {d.real_time_factor * d.speed:.2f} x real "
-                 f"time (asked: {d.speed:g} x): it waits for perception, which this machine "
-                 "cannot run as often as the drive needs (times are simulated seconds)")
+                 f"time (asked: {d.speed:g} x): it waits for the autopilot, which this "
+                 "machine cannot run as often per simulated second as the drive needs at that "
+                 "speed (times are simulated seconds)")
     if d.reason:
         text += f"\n\nReason: {d.reason}"
     return text

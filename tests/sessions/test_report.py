@@ -190,9 +190,10 @@ AMAPT_PERCEPTION = {"kind": "amapt", "model": "amapt_default.pt", "model_sha256"
 def test_perception_label_names_the_weights_and_how_they_ran():
     assert perception_label(AMAPT_PERCEPTION) == (
         "amapt_default.pt 0123abcd, resnet18 160 px int8, 4 views")
-    assert perception_label({**AMAPT_PERCEPTION, "image_size": [160, 192],
+    assert perception_label({**AMAPT_PERCEPTION, "image_size": [160, 192],  # (H, W)
                              "roll_views": 1}) == (
-        "amapt_default.pt 0123abcd, resnet18 160 x 192 px int8, 1 view")
+        "amapt_default.pt 0123abcd, resnet18 192 x 160 px int8, 1 view")
+    assert perception_label({**AMAPT_PERCEPTION, "model": None}).startswith("? 0123abcd")
     assert perception_label({"kind": "oracle", "label_size_px": 224}) == "oracle"
     for unusable in (None, "amapt", {}, {"kind": 3}):
         assert perception_label(unusable) == "-"

@@ -4,10 +4,10 @@
 camera renders at its rate on that clock, so the same code runs as fast as possible (benchmarks,
 ``spreg traverse``) or paced in real time by :class:`RealTimeDriver` (the UI). A real-time
 driver with ``pace_hz`` also waits for the traversal: the world runs at most ``1 / pace_hz``
-ahead of the newest camera frame the traversal has read, so a perceiver slower than that rate
+past the moment the traversal last took a camera frame, so a perceiver slower than that rate
 (a busy or small machine) slows the simulated world instead of driving the robot blind, and a
-drive on the page sees the world as often as the benchmarks' stepped surveys do. Two doors
-lead out:
+drive on the page perceives at least as often per simulated second as the benchmarks'
+stepped surveys. Two doors lead out:
 
 - :meth:`SimWorld.devices` gives what the traversal may use: a camera, a tracker and a robot,
   behind the protocols of :mod:`app.devices.base`, which expose no hidden truth;
@@ -16,6 +16,7 @@ lead out:
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -117,7 +118,7 @@ class SimWorld:
         self._em_buffer: deque[TrackerSample] = deque(maxlen=100_000)
         self._frames: deque[CameraFrame] = deque(maxlen=4)
         self._frame_index = 0
-        self._read_t = 0.0  # the time of the newest frame the traversal has read
+        self._read_t = 0.0  # the world's time when the traversal last took a frame
         self._times = [0.0]
         self._path = [self._robot.tip_position_ct]
         self._last_tip = self._robot.tip_position_ct
@@ -129,7 +130,7 @@ class SimWorld:
 
     @property
     def frame_read_t_s(self) -> float:
-        """Time stamp of the newest camera frame the traversal has read (0 before the first):
+        """The world's time when the traversal last took a camera frame (0 before the first):
         what a paced :class:`RealTimeDriver` waits on."""
         return self._read_t
 
@@ -216,7 +217,7 @@ class _SimCamera:
             return None
         frame = frames[-1]
         self.__last = frame.index
-        self.__world._read_t = frame.t_s
+        self.__world._read_t = self.__world.t_s
         return frame
 
     def stop(self) -> None: ...
@@ -274,27 +275,41 @@ class RealTimeDriver:
 
     ``speed`` 1 is real time (the UI); a driver that falls behind catches up by at most
     ``max_catch_up_s`` at once and counts the time it dropped in :attr:`dropped_s`. With
-    ``pace_hz`` it also never runs the world more than ``1 / pace_hz`` past the newest camera
-    frame the traversal has read (:attr:`SimWorld.frame_read_t_s`); the simulated time it held
-    back for that is :attr:`waited_s`, and :attr:`real_time_factor` is the share of wall time
-    x ``speed`` the world kept. ``clock`` and ``sleep`` are injectable (tests).
+    ``pace_hz`` it also never runs the world more than ``1 / pace_hz`` past the moment the
+    traversal last took a camera frame (:attr:`SimWorld.frame_read_t_s`; the camera must render
+    at least that often), so the traversal perceives at least ``pace_hz`` times per simulated
+    second; the simulated time it held back for that is :attr:`waited_s`. A traversal that has
+    taken no frame for ``max_wait_s`` of wall time is stalled, not slow: the world then runs
+    on (and the autopilot's watchdog stops the robot) until it takes one again.
+    :attr:`real_time_factor` is the share of wall time x ``speed`` the world kept since the
+    first frame was taken. ``clock`` and ``sleep`` are injectable (tests).
     """
 
     def __init__(self, world: SimWorld, *, speed: float = 1.0, max_catch_up_s: float = 0.25,
-                 pace_hz: float | None = None, clock=None, sleep=None) -> None:
+                 pace_hz: float | None = None, max_wait_s: float = 5.0, clock=None,
+                 sleep=None) -> None:
         import time
 
         if speed <= 0:
             raise ValueError(f"speed must be positive, got {speed}")
-        if pace_hz is not None and not pace_hz > 0:
-            raise ValueError(f"pace_hz must be positive, got {pace_hz}")
+        if pace_hz is not None:
+            if not pace_hz > 0:
+                raise ValueError(f"pace_hz must be positive, got {pace_hz}")
+            cfg = world.config
+            frame_every = math.ceil(1.0 / (cfg.camera_rate_hz * cfg.dt_s) - 1e-9) * cfg.dt_s
+            if world._camera is None or frame_every > 1.0 / pace_hz + 1e-9:
+                raise ValueError(f"pace_hz {pace_hz:g} needs a camera rendering at least that "
+                                 f"often (this world: "
+                                 f"{'none' if world._camera is None else cfg.camera_rate_hz})")
         self.world = world
         self.speed = speed
         self.max_catch_up_s = max_catch_up_s
         self.pace_hz = pace_hz
+        self.max_wait_s = float(max_wait_s)
         self.dropped_s = 0.0
         self.waited_s = 0.0
-        self._run_from: tuple[float, float] | None = None  # (wall, sim) when start() ran
+        self._run_from: tuple[float, float] | None = None  # (wall, sim) at the first frame taken
+        self._read_seen: tuple[float, float] | None = None  # (frame_read_t_s, wall) last seen
         self._clock = clock or time.monotonic
         self._sleep = sleep or time.sleep
         self._stop = threading.Event()
@@ -308,7 +323,7 @@ class RealTimeDriver:
         if behind > self.max_catch_up_s:
             self.dropped_s += behind - self.max_catch_up_s
             behind = self.max_catch_up_s
-        if self.pace_hz is not None:  # not past what the traversal has seen
+        if self.pace_hz is not None and not self._stalled():  # not past what it has seen
             room = max(0.0, self.world.frame_read_t_s + 1.0 / self.pace_hz - self.world.t_s)
             if behind > room:
                 self.waited_s += behind - room
@@ -324,7 +339,6 @@ class RealTimeDriver:
             raise RuntimeError("the driver is already running")
         self._stop.clear()
         wall0, sim0 = self._clock(), self.world.t_s
-        self._run_from = (wall0, sim0)
 
         def run() -> None:
             while not self._stop.is_set():
@@ -333,10 +347,22 @@ class RealTimeDriver:
         self._thread = threading.Thread(target=run, name="spreg-sim", daemon=True)
         self._thread.start()
 
+    def _stalled(self) -> bool:
+        """Note when the traversal takes a frame; True once it has taken none for
+        ``max_wait_s`` of wall time."""
+        read, now = self.world.frame_read_t_s, self._clock()
+        if self._read_seen is None or read != self._read_seen[0]:
+            if self._run_from is None and self._read_seen is not None:
+                self._run_from = (now, self.world.t_s)  # the traversal took its first frame
+            self._read_seen = (read, now)
+            return False
+        return now - self._read_seen[1] > self.max_wait_s
+
     @property
     def real_time_factor(self) -> float | None:
-        """Simulated seconds per wall second x ``speed`` since :meth:`start` (1: the world kept
-        up; less: it dropped time or waited for the traversal); None before it ran."""
+        """Simulated seconds per wall second x ``speed`` since the traversal took its first
+        frame (1: the world kept up; less: it dropped time or waited for the traversal); None
+        before that, or without ``pace_hz``."""
         if self._run_from is None:
             return None
         wall = (self._clock() - self._run_from[0]) * self.speed

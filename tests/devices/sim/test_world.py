@@ -244,46 +244,68 @@ def test_real_time_driver_paces_the_clock(anatomy):
         RealTimeDriver(world, speed=0.0)
 
 
-def test_a_paced_driver_waits_for_the_traversal_to_read_its_frames(anatomy):
+def test_a_paced_driver_waits_for_the_traversal_to_take_its_frames(anatomy):
     from app.devices.sim.world import RealTimeDriver
 
     world = SimWorld(anatomy, SimConfig(camera_rate_hz=25.0, camera=CameraModel(32, 32)))
     camera = world.devices().camera
     now = [0.0]
     driver = RealTimeDriver(world, pace_hz=10.0, clock=lambda: now[0], sleep=lambda s: None)
-    # ticked by hand as start()'s thread does: wall start 0 plus what the driver held back
-    for wall in (0.05, 0.1, 0.2, 0.5, 2.0):  # nothing reads: the world stops 0.1 s in
+
+    def tick(wall: float) -> None:  # as start()'s thread does: wall start 0 + what it held back
         now[0] = wall
-        driver.tick((driver.dropped_s + driver.waited_s), 0.0)
+        driver.tick(driver.dropped_s + driver.waited_s, 0.0)
+
+    for wall in (0.05, 0.1, 0.2, 0.5, 2.0):  # nothing takes a frame: the world stops 0.1 s in
+        tick(wall)
     assert world.t_s == pytest.approx(0.1) and world.frame_read_t_s == 0.0
     assert driver.dropped_s + driver.waited_s == pytest.approx(1.9)
-    frame = camera.read()  # the traversal sees the newest frame: the world may go on
-    assert frame is not None and world.frame_read_t_s == frame.t_s == pytest.approx(0.08)
-    now[0] = 2.05
-    driver.tick((driver.dropped_s + driver.waited_s), 0.0)
+    assert driver.real_time_factor is None  # measured from the first frame taken
+    frame = camera.read()  # the traversal takes the newest frame: the world may go on
+    assert frame.t_s == pytest.approx(0.08) and world.frame_read_t_s == pytest.approx(0.1)
+    tick(2.05)
     assert world.t_s == pytest.approx(0.15)  # 50 ms of wall time, within its 0.1 s of room
-    now[0] = 3.0
-    driver.tick((driver.dropped_s + driver.waited_s), 0.0)
-    assert world.t_s == pytest.approx(0.18)  # held 0.1 s past the frame it saw
+    tick(3.0)
+    assert world.t_s == pytest.approx(0.2)  # held 0.1 s past the moment it took the frame
+    assert driver.real_time_factor == pytest.approx(0.1 / 0.95)
+    for _ in range(3):  # a traversal taking a frame every 0.1 s of wall time keeps real time
+        camera.read()
+        tick(now[0] + 0.1)
+    assert world.t_s == pytest.approx(0.5)
     unpaced = RealTimeDriver(SimWorld(anatomy, SimConfig(with_camera=False)),
                              clock=lambda: now[0], sleep=lambda s: None)
-    unpaced.tick(2.8, 0.0)  # without pace_hz only the catch-up limit holds it
-    assert unpaced.world.t_s == pytest.approx(0.2)
-    with pytest.raises(ValueError, match="pace_hz"):
-        RealTimeDriver(world, pace_hz=0.0)
+    unpaced.tick(now[0] - 0.2, 0.0)  # without pace_hz only the catch-up limit holds it
+    assert unpaced.world.t_s == pytest.approx(0.2) and unpaced.real_time_factor is None
 
 
-def test_the_real_time_factor_says_how_much_of_the_wall_clock_the_world_kept(anatomy):
+def test_a_stalled_traversal_does_not_hold_the_world(anatomy):
     from app.devices.sim.world import RealTimeDriver
 
-    world = SimWorld(anatomy, SimConfig(with_camera=False))
-    now = [10.0]
-    driver = RealTimeDriver(world, speed=2.0, clock=lambda: now[0], sleep=lambda s: None)
-    assert driver.real_time_factor is None  # not started
-    driver._run_from = (10.0, 0.0)
-    world.step(50)  # 0.5 s simulated in 0.5 s of wall time at 2x: half the pace asked
-    now[0] = 10.5
-    assert driver.real_time_factor == pytest.approx(0.5)
+    world = SimWorld(anatomy, SimConfig(camera_rate_hz=25.0, camera=CameraModel(32, 32)))
+    now = [0.0]
+    driver = RealTimeDriver(world, pace_hz=10.0, max_wait_s=1.0, clock=lambda: now[0],
+                            sleep=lambda s: None)
+    for wall in (0.0, 0.5, 0.9):  # held: 0.1 s in, nothing taken for up to 0.9 s
+        now[0] = wall
+        driver.tick(driver.dropped_s + driver.waited_s, 0.0)
+    assert world.t_s == pytest.approx(0.1)
+    now[0] = 1.2  # nothing for more than max_wait_s: stalled, the world runs on
+    driver.tick(driver.dropped_s + driver.waited_s, 0.0)
+    assert world.t_s == pytest.approx(0.35)  # 0.25 s at once, the catch-up limit
+
+
+def test_pacing_needs_a_camera_at_least_as_fast(anatomy):
+    from app.devices.sim.world import RealTimeDriver
+
+    with pytest.raises(ValueError, match="pace_hz"):
+        RealTimeDriver(SimWorld(anatomy, SimConfig(camera_rate_hz=25.0)), pace_hz=0.0)
+    with pytest.raises(ValueError, match="camera rendering at least that often"):
+        RealTimeDriver(SimWorld(anatomy, SimConfig(camera_rate_hz=10.0)), pace_hz=15.0)
+    with pytest.raises(ValueError, match="none"):
+        RealTimeDriver(SimWorld(anatomy, SimConfig(with_camera=False)), pace_hz=15.0)
+    with pytest.raises(ValueError, match="at least that often"):  # 1/15 s is not on the 10 ms grid
+        RealTimeDriver(SimWorld(anatomy, SimConfig(camera_rate_hz=15.0)), pace_hz=15.0)
+    RealTimeDriver(SimWorld(anatomy, SimConfig(camera_rate_hz=20.0)), pace_hz=15.0)
 
 
 def test_divergence_warps_distally_and_statically(anatomy):
