@@ -298,13 +298,15 @@ def drive_markdown(d: DriveView | None) -> str:
     text = (f"State **{d.state}** ({d.mode}), toward {d.target_name}; {d.elapsed_s:.0f} s, "
             f"{d.n_em_samples} EM samples, landmarks reached: "
             f"{', '.join(d.landmarks_reached) or 'none'}")
+    ended = d.state in ("done", "aborted")
     if d.real_time_factor is not None and d.real_time_factor < 0.9:
-        text += (f"\n\nThe simulated world runs at {d.real_time_factor * d.speed:.2f} x real "
-                 f"time (asked: {d.speed:g} x): it waits for the autopilot, which this "
-                 "machine cannot run as often per simulated second as the drive needs at that "
-                 "speed (times are simulated seconds)")
+        text += (f"\n\nThe simulated world {'ran' if ended else 'runs'} at "
+                 f"{d.real_time_factor * d.speed:.2f} x real time (asked: {d.speed:g} x): it "
+                 "waits for the autopilot, which this machine cannot run as often per "
+                 "simulated second as the drive needs at that speed (times are simulated "
+                 "seconds)")
     if d.reason:
-        text += f"\n\nReason: {d.reason}"
+        text += f"\n\n{'Outcome' if d.state == 'done' else 'Reason'}: {d.reason}"
     return text
 
 

@@ -26,3 +26,7 @@ def test_a_world_that_waits_for_perception_says_its_pace():
     slow = drive_markdown(_drive(real_time_factor=0.1, speed=2.0))
     assert "runs at 0.20 x real time (asked: 2 x): it waits for the autopilot" in slow
     assert "simulated seconds" in slow
+    done = drive_markdown(_drive(state="done", real_time_factor=0.15,
+                                 reason="every landmark reached"))
+    assert "world ran at 0.15 x real time" in done
+    assert done.endswith("Outcome: every landmark reached")
