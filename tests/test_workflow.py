@@ -191,10 +191,12 @@ def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, f
     kinds = [json.loads(line)["kind"] for line in events.read_text().splitlines()]
     if paced:  # the world never ran more than 1/15 s past what the autopilot saw: no stop
         assert "watchdog" not in kinds and drive.state == "running", (kinds, drive)
-        # it perceived at least 15 times per simulated second (each frame it takes is the
-        # newest, up to one camera period older than the moment it took it)
-        assert gaps.mean() <= 1.0 / PACE_HZ + 0.005
-        assert gaps.max() <= 1.0 / PACE_HZ + 1.0 / backend.camera_rate_hz + 1e-6
+        # it perceived at least 15 times per simulated second: the moments it took a frame
+        # are at most 1/15 s apart, and each frame it took is the newest, up to one camera
+        # period older than that moment
+        period = 1.0 / backend.camera_rate_hz
+        assert gaps.mean() <= 1.0 / PACE_HZ + period / len(gaps) + 1e-6
+        assert gaps.max() <= 1.0 / PACE_HZ + period + 1e-6
         assert drive.real_time_factor < 0.5 and drive.elapsed_s < 2.0
     else:  # the world ran on while the network was busy: the watchdog stopped the robot
         assert "watchdog" in kinds, kinds
