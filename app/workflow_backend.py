@@ -127,7 +127,8 @@ class SimBackend:
     and the session run on the world's clock (``DeviceSet.clock``), so the watchdog, the time
     limit, completion times and event times are simulated seconds; a perceiver that returns
     nothing for 5 s of wall time no longer holds the world, and the watchdog stops the robot.
-    None: the world follows the wall clock whatever the perceiver does.
+    Faster than 2 x real time the pace gives way to the autopilot's 30 Hz control loop
+    (:meth:`pace_for`). None: the world follows the wall clock whatever the perceiver does.
     The model choice :data:`TRAIN_KIND` trains AMAPT for the loaded patient
     (:func:`app.pipeline.amapt.patient.train_for_patient`, settings ``training``) into a new
     folder under ``models_root``, starting from the shipped weights when they are of the same
@@ -153,6 +154,17 @@ class SimBackend:
         self.training = training or PatientTrainingConfig()
         self._trained: str | None = None  # the summary of the last patient training
         self._precision: dict[str, str] = {}  # model kind -> its prepared backbone precision
+
+    def pace_for(self, speed: float) -> float | None:
+        """The world's pace at ``speed``: ``pace_hz``, or, when faster than real time, at most
+        what the autopilot's control loop (30 frames per wall second) can take, so that a
+        quicker demo is not held to the wall clock by its polling; None: not paced."""
+        if self.pace_hz is None:
+            return None
+        from app.autopilot import AutopilotConfig
+
+        polls_per_sim_s = 1.0 / (AutopilotConfig().control_period_s * speed)
+        return min(self.pace_hz, polls_per_sim_s)
 
     def start_weights(self, cfg: PatientTrainingConfig) -> str | None:
         """The weights a patient training starts from: ``cfg.init_weights`` when set, else the
@@ -264,7 +276,8 @@ class SimBackend:
         camera = CameraModel(self.camera_px, self.camera_px, CameraModel().fov_rad)
         sim = make_sim(plan, seed=seed, real_time=False,
                        config=SimConfig(camera_rate_hz=self.camera_rate_hz, camera=camera))
-        sim.driver = driver = RealTimeDriver(sim.world, speed=float(speed), pace_hz=self.pace_hz)
+        sim.driver = driver = RealTimeDriver(sim.world, speed=float(speed),
+                                             pace_hz=self.pace_for(float(speed)))
         driver.start()
         world = sim.world
         dev = sim.devices

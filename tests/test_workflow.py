@@ -203,6 +203,19 @@ def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, f
         assert gaps.max() > 0.25
 
 
+def test_the_pace_gives_way_to_the_control_loop_only_faster_than_real_time(tmp_path):
+    from app.workflow_backend import PACE_HZ, SimBackend
+
+    backend = SimBackend(tmp_path / "absent.pt")
+    assert backend.pace_for(1.0) == backend.pace_for(0.25) == PACE_HZ
+    # at 4 x the 30 Hz control loop takes 7.5 frames per simulated second at most: held to
+    # 15 the world could not go faster than 2 x
+    assert backend.pace_for(4.0) == pytest.approx(7.5)
+    assert SimBackend(tmp_path / "absent.pt", pace_hz=None).pace_for(4.0) is None
+    with pytest.raises(ValueError, match="pace_hz"):
+        SimBackend(tmp_path / "absent.pt", pace_hz=0.0)
+
+
 def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir, fast_plan):
     from app.pipeline.amapt.patient import PatientTrainingConfig
     from app.pipeline.amapt.predictor import AmaptPredictor
