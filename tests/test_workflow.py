@@ -204,8 +204,10 @@ def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, f
 
 
 def test_the_pace_gives_way_to_the_control_loop_only_faster_than_real_time(tmp_path):
+    from app.survey import SurveyConfig
     from app.workflow_backend import PACE_HZ, SimBackend
 
+    assert PACE_HZ == SurveyConfig.camera_rate_hz  # the rate the benchmarked surveys perceive at
     backend = SimBackend(tmp_path / "absent.pt")
     assert backend.pace_for(1.0) == backend.pace_for(0.25) == PACE_HZ
     # at 4 x the 30 Hz control loop takes 7.5 frames per simulated second at most: held to

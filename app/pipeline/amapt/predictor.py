@@ -213,12 +213,10 @@ class AmaptPredictor:
         """What this predictor runs, for a session's metadata: the weights (file name and
         SHA-256), the network, its input size, the backbone's precision, the roll views and
         the decision threshold."""
-        digest = hashlib.sha256()
         with open(self.model_path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
+            digest = hashlib.file_digest(f, "sha256").hexdigest()
         cfg = self.model.config
-        return {"kind": "amapt", "model": self.model_path.name, "model_sha256": digest.hexdigest(),
+        return {"kind": "amapt", "model": self.model_path.name, "model_sha256": digest,
                 "backbone": cfg.backbone, "image_size": list(cfg.image_size),
                 "precision": self.precision, "roll_views": self.roll_views,
                 "threshold": self.threshold}
