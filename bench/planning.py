@@ -5,8 +5,10 @@ clinical-size 512 x 512 x 400 phantom at 0.7 x 0.7 x 1.0 mm, each in a fresh pro
 its peak memory is its own, prints a table and writes ``bench/out/planning.json``.
 
 Measures (generations 0-6; ``app.pipeline.metrics``): TD, BD, leakage, centerline mean distance
-to truth (mm), lobar-name accuracy; per stage, time and peak traced memory (tracemalloc, which
-numpy reports its arrays to) besides the process's peak resident memory. The baseline in the
+to truth (mm), lobar-name accuracy, the lumen surface's offset from the true wall (median per
+generation 0-4, mm, negative inside: the range over those generations is printed); per
+stage, time and peak traced memory (tracemalloc, which numpy reports its arrays to) besides
+the process's peak resident memory. The baseline in the
 same run is the central-airway stage alone (a single explosion-controlled threshold,
 ``SegmentationConfig`` with the distal stage off), so the gain of the distal stage is a ratio
 measured on the same machine.
@@ -31,7 +33,7 @@ CASES = {
 
 
 def _run(name: str, kwargs: dict, baseline: bool, queue) -> None:
-    from app.pipeline.metrics import score_planning
+    from app.pipeline.metrics import score_planning, surface_offset_mm
     from app.pipeline.phantom import PhantomConfig, build_phantom
     from app.pipeline.plan import PlanConfig, make_plan
     from app.pipeline.segmentation import SegmentationConfig
@@ -61,6 +63,7 @@ def _run(name: str, kwargs: dict, baseline: bool, queue) -> None:
     tracemalloc.stop()
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     s = score_planning(plan.mask, plan.tree, ph.truth.lumen_mask(ph.ct), ph.tree, ph.ct.ct_T_ijk)
+    offsets = surface_offset_mm(plan.lumen_mesh.vertices, ph.truth.lumen_sdf, ph.tree)
     queue.put({
         "case": name + (" (baseline)" if baseline else ""), "shape": list(ph.ct.shape),
         "build_s": t_build, "plan_s": t_plan, "stages_s": plan.timings_s,
@@ -69,6 +72,7 @@ def _run(name: str, kwargs: dict, baseline: bool, queue) -> None:
         "td": s.tree_length_detected, "bd": s.branches_detected, "leakage": s.leakage,
         "centerline_mm": s.centerline_distance_mm, "names": s.name_accuracy,
         "branches": len(plan.tree), "true_branches": len(ph.tree),
+        "surface_offset_mm": {o.generation: o.median_mm for o in offsets},
     })
 
 
@@ -89,7 +93,9 @@ def main(cases: list[str], baseline: bool) -> None:
                   f"surf {st['surface']:.1f})  peak {r['peak_gb']:.1f} GB (stages "
                   f"{max(r['stage_peak_gb'].values()):.1f})  "
                   f"TD {r['td']:.3f}  BD {r['bd']:.3f}  leak {r['leakage']:.3f}  "
-                  f"cl {r['centerline_mm']:.2f} mm  names {r['names']:.0%}", flush=True)
+                  f"cl {r['centerline_mm']:.2f} mm  names {r['names']:.0%}  "
+                  f"surface {min(r['surface_offset_mm'].values()):+.2f}.."
+                  f"{max(r['surface_offset_mm'].values()):+.2f} mm", flush=True)
     out = Path(__file__).resolve().parent / "out"
     out.mkdir(exist_ok=True)
     (out / "planning.json").write_text(json.dumps(rows, indent=1))

@@ -10,7 +10,10 @@ Planning measures follow the EXACT'09 / ATM'22 airway challenges:
 - centerline distance: mean distance (mm) from each extracted centerline point to the
   reference centerline;
 - name accuracy: for each reference name, whether the branch given that name runs along the
-  reference branch of that name (majority of its central points nearest to it).
+  reference branch of that name (majority of its central points nearest to it);
+- surface offset: per generation, the signed distance from the planned lumen surface's vertices
+  to the true lumen surface (negative: the plan's wall lies inside the true lumen, a narrower
+  airway), each vertex counted in the generation of its nearest reference centerline point.
 
 Traversal and registration measures follow the SpReg paper (section III):
 
@@ -23,6 +26,7 @@ Traversal and registration measures follow the SpReg paper (section III):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +38,7 @@ __all__ = [
     "PairedComparison",
     "PathError",
     "PlanningScores",
+    "SurfaceOffset",
     "compare_paired",
     "path_traversal_error",
     "target_errors_mm",
@@ -42,6 +47,7 @@ __all__ = [
     "leakage",
     "name_accuracy",
     "score_planning",
+    "surface_offset_mm",
     "tree_length_detected",
 ]
 
@@ -111,6 +117,45 @@ def name_accuracy(tree: AirwayTree, reference: AirwayTree,
         votes = np.bincount(reference.nearest(central).branch_id, minlength=len(reference))
         out[name] = int(votes.argmax()) == ref_names[name]
     return out
+
+
+@dataclass(frozen=True)
+class SurfaceOffset:
+    """Signed distance (mm) of one generation's planned surface from the true one: negative
+    where the planned wall lies inside the true lumen."""
+
+    generation: int
+    median_mm: float
+    p10_mm: float
+    p90_mm: float
+    n: int
+
+
+def surface_offset_mm(vertices_ct: NDArray, true_signed_distance: Callable[[NDArray], NDArray],
+                      reference: AirwayTree, *, max_generation: int = 4
+                      ) -> tuple[SurfaceOffset, ...]:
+    """How far a planned lumen surface lies from the true one, per generation 0..``max_generation``.
+
+    ``true_signed_distance`` maps (N, 3) LPS points to the signed distance to the true lumen
+    surface (mm, negative inside, e.g. :meth:`PhantomTruth.lumen_sdf`); each vertex of the
+    planned surface is counted in the generation of its nearest ``reference`` centerline point.
+    Generations without vertices are left out.
+    """
+    v = np.asarray(vertices_ct, dtype=np.float64).reshape(-1, 3)
+    if not len(v):
+        raise ValueError("the planned surface has no vertices")
+    d = np.asarray(true_signed_distance(v), dtype=np.float64).reshape(-1)
+    if d.shape != (len(v),):
+        raise ValueError(f"true_signed_distance gave {d.shape} values for {len(v)} points")
+    generation = {b.id: b.generation for b in reference.branches}
+    g = np.array([generation[int(i)] for i in reference.nearest(v).branch_id])
+    out = []
+    for k in range(max_generation + 1):
+        dk = d[(g == k) & np.isfinite(d)]
+        if len(dk):
+            p10, med, p90 = np.percentile(dk, [10, 50, 90])
+            out.append(SurfaceOffset(k, float(med), float(p10), float(p90), len(dk)))
+    return tuple(out)
 
 
 @dataclass(frozen=True)

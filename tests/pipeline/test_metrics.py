@@ -87,3 +87,37 @@ def test_name_accuracy_detects_swapped_names(tree):
         for b in tree.branches))
     got = name_accuracy(swapped, tree)
     assert got == {"Trachea": True, "RMB": False, "LMB": False}
+
+
+def test_surface_offset_is_signed_and_split_by_generation(tree):
+    from app.pipeline.metrics import surface_offset_mm
+
+    # the true lumen: capsules of radius 2 around each reference branch
+    def capsule_sdf(points, r=2.0):
+        p = np.asarray(points, dtype=float)
+        d = [np.min(np.linalg.norm(p[:, None] - b.points[None], axis=2), axis=1) - r
+             for b in tree.branches]
+        return np.min(d, axis=0)
+
+    # planned walls 0.3 mm inside around the trachea, 0.5 mm outside around the children
+    rng = np.random.default_rng(0)
+    verts = []
+    for b, radius in ((tree[0], 1.7), (tree[1], 2.5), (tree[2], 2.5)):
+        axis = b.points[-1] - b.points[0]
+        axis /= np.linalg.norm(axis)
+        side = np.cross(axis, [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        up = np.cross(axis, side)
+        for _ in range(200):
+            c = b.points[rng.integers(5, len(b.points) - 5)]
+            a = rng.uniform(0, 2 * np.pi)
+            verts.append(c + radius * (np.cos(a) * side + np.sin(a) * up))
+    rows = surface_offset_mm(np.array(verts), capsule_sdf, tree)
+    assert [r.generation for r in rows] == [0, 1]  # no vertices beyond generation 1
+    by_gen = {r.generation: r for r in rows}
+    assert by_gen[0].median_mm == pytest.approx(-0.3, abs=0.02)
+    assert by_gen[1].median_mm == pytest.approx(0.5, abs=0.02)
+    assert by_gen[0].n == 200 and by_gen[1].n == 400
+    assert by_gen[0].p10_mm <= by_gen[0].median_mm <= by_gen[0].p90_mm
+    with pytest.raises(ValueError, match="no vertices"):
+        surface_offset_mm(np.zeros((0, 3)), capsule_sdf, tree)

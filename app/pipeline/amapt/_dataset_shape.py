@@ -20,8 +20,8 @@ that keys on the planned surface's voxel-scale relief (under the endoscope's lig
 rings along the trachea) loses the airway where the real wall is smoother.
 
 Before any of that, a copy of the plan's mesh can be pushed out along its normals by a random
-distance (``wall_offset_mm``, off by default; :func:`offset_surface`): the segmented lumen is
-narrower than the airway (see :class:`ShapeConfig`).
+distance (``wall_offset_mm``, off by default; :func:`offset_surface`), to draw a lumen wider
+than the segmented one (see :class:`ShapeConfig`).
 """
 
 from __future__ import annotations
@@ -89,11 +89,10 @@ class ShapeConfig:
     wall_offset_mm : (float, float)
         Range (uniform) of the distance a copy of the plan's mesh is pushed out along its
         normals before it is reshaped (one draw per copy; tube models have their own,
-        ``tubes.wall_offset_mm``). A lumen segmented by a threshold well below the air-wall
-        midpoint ends inside the wall's partial-volume voxels: on the default phantom's plan
-        (0.8 x 0.8 x 1 mm voxels) the mesh lies 0.25-0.6 mm inside the true wall in every
-        airway of generations 0-3. Off by default: with 0-0.6 mm, two fine-tunes scored lower
-        on the plan's mesh and no higher on the true anatomy (see the README).
+        ``tubes.wall_offset_mm``). Off by default: the plan's mesh is close to the true wall
+        (on the default phantom a median 0.10-0.12 mm inside it in generations 0-4,
+        :func:`~app.pipeline.metrics.surface_offset_mm`), and with 0-0.6 mm two fine-tunes
+        scored lower on the plan's mesh and no higher on the true anatomy (see the README).
     """
 
     enabled: bool = True

@@ -62,12 +62,13 @@ class TubeConfig:
         largest sphere inside the segmented voxels, falls short of the wall by up to half a
         voxel, so the range reaches above 1 more than below.
     wall_offset_mm : (float, float)
-        Added to every radius of a copy (one draw per copy, after the factor). A lumen
-        segmented by a threshold well below the air-wall midpoint (the planner keeps the
-        deepest one that does not leak) ends inside the partial-volume voxels of the wall, so
-        the whole segmented tree is narrower than the airways by a fraction of a voxel; on
-        the default phantom's plan (0.8 x 0.8 x 1 mm voxels) by 0.2-0.6 mm. Every copy drawn at or
-        below the plan's radii would teach the network a narrower lumen than the patient's.
+        Added to every radius of a copy (one draw per copy, after the factor). A tree's
+        radii are the distance transform's largest inscribed spheres, measured from a
+        centerline a fraction of a voxel off the true axis, so they fall short of the wall:
+        on the default phantom's plan (0.8 x 0.8 x 1 mm voxels) by 0.3-0.5 mm (median per
+        generation 0-3), while its mesh lies only 0.10-0.12 mm inside the true wall. Every
+        copy drawn at or below the plan's radii would teach the network a narrower lumen than
+        the patient's.
     step_mm : (float, float)
         The marching-cubes grid step.
     prune_probability : float

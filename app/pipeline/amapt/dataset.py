@@ -315,8 +315,8 @@ class FrameGenerator:
             self._axis_kd = cKDTree(np.array([p for _, _, p in points]))
         self._given_tools = self._plan_tools
         if self._given is not None and cfg.shape.enabled and max(cfg.shape.wall_offset_mm) > 0:
-            # rendered on the plan's mesh pushed out by the middle of the copies' range: the
-            # plan's own lumen is narrower than the airways the poses were driven in
+            # rendered on the plan's mesh pushed out by the middle of the copies' range, so
+            # that the given poses see the lumen width the drawn ones do
             wider = LumenScene(scene.tree, offset_surface(
                 scene.vertices_ct, scene.faces, scene.tree,
                 float(np.mean(cfg.shape.wall_offset_mm))), scene.faces, scene.source)
