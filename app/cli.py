@@ -276,7 +276,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
     tubes = TubeConfig(**({} if args.tube_fraction is None else {"fraction": args.tube_fraction}),
                        **({} if args.tube_prune is None
-                          else {"prune_probability": args.tube_prune}))
+                          else {"prune_probability": args.tube_prune}),
+                       **({} if args.tube_grow is None
+                          else {"grow_probability": args.tube_grow}))
     config = DatasetConfig(
         shape=ShapeConfig(enabled=not args.no_reshape, tubes=tubes,
                           wall_offset_mm=tuple(args.mesh_offset)),
@@ -730,6 +732,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tube-prune", type=float, metavar="P",
                    help="chance that a tube model leaves out a branch of generation 5 or deeper "
                         "with its subtree (default 0, TubeConfig's: every branch built)")
+    p.add_argument("--tube-grow", type=float, metavar="P",
+                   help="chance that a tube model continues a leaf of generation 4 or deeper "
+                        "by a made-up airway past the plan's end (default 0, TubeConfig's)")
     p.add_argument("--mesh-offset", type=float, nargs=2, default=(0.0, 0.0),
                    metavar=("LO", "HI"),
                    help="push each reshaped copy of the plan's mesh out along its normals by a "

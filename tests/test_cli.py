@@ -289,7 +289,7 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert main([*common[:3], str(only_main), *common[4:], "--n", "2",
                  "--deeper-weight", "0", "--tube-fraction", "0.25", "--turn-fraction", "0",
                  "--mesh-offset", "0", "0.4", "--generation-weights", "1", "1", "1", "2",
-                 "--tube-prune", "0.5"]) == 0
+                 "--tube-prune", "0.5", "--tube-grow", "0.7"]) == 0
     generator = open_dataset(only_main).manifest["generator"]
     assert generator["poses"]["deeper_weight"] == 0.0
     assert generator["poses"]["generation_weights"] == [1.0, 1.0, 1.0, 2.0]
@@ -300,6 +300,8 @@ def test_dataset_writes_resumes_and_refuses_to_overwrite(tmp_path, capsys):
     assert generator["shape"]["tubes"]["fraction"] == 0.25
     assert generator["shape"]["tubes"]["prune_probability"] == 0.5
     assert ds.manifest["generator"]["shape"]["tubes"]["prune_probability"] == 0.0
+    assert generator["shape"]["tubes"]["grow_probability"] == 0.7
+    assert ds.manifest["generator"]["shape"]["tubes"]["grow_probability"] == 0.0
     assert ds.manifest["generator"]["shape"]["tubes"]["fraction"] == TubeConfig().fraction
     assert generator["shape"]["wall_offset_mm"] == [0.0, 0.4]
     assert ds.manifest["generator"]["shape"]["wall_offset_mm"] == [0.0, 0.0]  # off by default

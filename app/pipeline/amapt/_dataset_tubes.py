@@ -23,6 +23,15 @@ the tube model's branches past generation 4 and a network trained without this f
 segmental airways from inside in 1-9 of 41-47 frames each instead of 23-29). Tube models can
 therefore leave out deep subtrees (``TubeConfig.prune_probability``); what a copy leaves out is not
 labelled visible in its frames and gets no camera poses.
+
+The other side of the same uncertainty: a segmented leaf is seldom where the patient's airway
+ends. On the default phantom the plan's lumen lacks a quarter of the true surface of
+generations 6 and 7, where the true airways run on past the plan's blind ends. Tube models can
+therefore grow made-up airways past the plan's leaves (``TubeConfig.grow_probability``): a
+tapering stem along the leaf's last tangent, often dividing in two, so that whether a deep
+branch ends, and how it goes on, tells nothing. The growth has no airway id: it is never
+labelled and gets no poses, and it does not change the labels of the plan's airways other than
+by what it hides.
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.phantom import cones_mesh
 from app.pipeline.sdf import RoundCone
 
-__all__ = ["TubeConfig", "draw_tube_mesh", "pruned_subtrees", "tree_cones"]
+__all__ = ["TubeConfig", "draw_tube_mesh", "grown_airways", "pruned_subtrees", "tree_cones"]
 
 #: radii below this (mm) are raised to it: a tube thinner than the grid would break apart
 MIN_RADIUS_MM = 0.5
@@ -76,6 +85,12 @@ class TubeConfig:
         a copy with everything beyond it (one draw per such branch; 0: every branch built).
     prune_from_generation : int
         The shallowest generation that may be left out.
+    grow_probability : float
+        Chance that a leaf of the copy (a branch of generation ``grow_from_generation`` or
+        deeper with none of its children built) is continued by a made-up airway
+        (:func:`grown_airways`; 0: never).
+    grow_from_generation : int
+        The shallowest generation whose leaves may grow.
     """
 
     fraction: float = 0.5
@@ -86,6 +101,8 @@ class TubeConfig:
     step_mm: tuple[float, float] = (0.5, 0.8)
     prune_probability: float = 0.0
     prune_from_generation: int = 5
+    grow_probability: float = 0.0
+    grow_from_generation: int = 4
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.fraction <= 1.0:
@@ -102,6 +119,11 @@ class TubeConfig:
         if self.prune_from_generation < 1:
             raise ValueError("prune_from_generation must be >= 1 (the trachea stays), got "
                              f"{self.prune_from_generation}")
+        if not 0.0 <= self.grow_probability <= 1.0:
+            raise ValueError(f"grow_probability must be in [0, 1], got {self.grow_probability}")
+        if self.grow_from_generation < 1:
+            raise ValueError("grow_from_generation must be >= 1, got "
+                             f"{self.grow_from_generation}")
 
 
 def tree_cones(tree: AirwayTree, *, spacing_mm: float = 1.0, smoothing_mm: float = 0.0,
@@ -158,6 +180,70 @@ def pruned_subtrees(rng: np.random.Generator, tree: AirwayTree, probability: flo
     return frozenset(gone)
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+def _turned(rng: np.random.Generator, direction: np.ndarray, angle_rad: float) -> np.ndarray:
+    """``direction`` turned by ``angle_rad`` toward a random perpendicular."""
+    d = _unit(direction)
+    side = _unit(np.cross(d, rng.normal(size=3)))
+    return _unit(np.cos(angle_rad) * d + np.sin(angle_rad) * side)
+
+
+#: made-up airways: stem length, stem bend, chance of dividing, daughters' angle and length
+GROW_STEM_MM = (5.0, 15.0)
+GROW_BEND_DEG = 15.0
+GROW_DIVIDE = 0.6
+GROW_DAUGHTER_DEG = (20.0, 45.0)
+GROW_DAUGHTER_MM = (4.0, 10.0)
+
+
+def grown_airways(rng: np.random.Generator, tree: AirwayTree, probability: float,
+                  from_generation: int, leave_out: frozenset[int] = frozenset(), *,
+                  radius_offset_mm: float = 0.0) -> tuple[RoundCone, ...]:
+    """Made-up continuations of the leaves of ``tree`` without ``leave_out``: each branch of
+    generation ``from_generation`` or deeper whose children are all left out (or that has
+    none) is continued, with ``probability``, by a stem along its last tangent (bent by up to
+    ``GROW_BEND_DEG``, 0.7-0.9 of the leaf's end radius tapering by a sixth) that divides, with
+    chance ``GROW_DIVIDE``, into two narrower daughters on opposite sides. Radii are widened by
+    ``radius_offset_mm`` like the tree's (:func:`tree_cones`)."""
+    if probability <= 0:
+        return ()
+    cones: list[RoundCone] = []
+
+    def cone(a: np.ndarray, b: np.ndarray, ra: float, rb: float) -> None:
+        cones.append(RoundCone(tuple(a), tuple(b),  # type: ignore[arg-type]
+                               max(ra + radius_offset_mm, MIN_RADIUS_MM),
+                               max(rb + radius_offset_mm, MIN_RADIUS_MM)))
+
+    for b in tree.branches:
+        if (b.id in leave_out or b.generation < from_generation or len(b.points) < 2
+                or not all(c in leave_out for c in b.child_ids)):
+            continue
+        if rng.random() >= probability:
+            continue
+        end = np.asarray(b.points[-1], dtype=np.float64)
+        r0 = float(np.median(np.asarray(b.radii)[-5:])) * float(rng.uniform(0.7, 0.9))
+        length = float(rng.uniform(*GROW_STEM_MM))
+        bend = np.radians(GROW_BEND_DEG)
+        d1 = _turned(rng, b.tangents[-1], float(rng.uniform(0, bend)))
+        mid = end + 0.5 * length * d1
+        d2 = _turned(rng, d1, float(rng.uniform(0, bend)))
+        tip = mid + 0.5 * length * d2
+        r_mid, r_tip = r0 * 11 / 12, r0 * 5 / 6
+        cone(end, mid, r0, r_mid)
+        cone(mid, tip, r_mid, r_tip)
+        if rng.random() < GROW_DIVIDE:
+            side = _unit(np.cross(d2, rng.normal(size=3)))
+            for sign in (1.0, -1.0):
+                a = np.radians(float(rng.uniform(*GROW_DAUGHTER_DEG)))
+                d = _unit(np.cos(a) * d2 + sign * np.sin(a) * side)
+                r = r_tip * float(rng.uniform(0.65, 0.85))
+                cone(tip, tip + float(rng.uniform(*GROW_DAUGHTER_MM)) * d, r, 0.8 * r)
+    return tuple(cones)
+
+
 def draw_tube_mesh(rng: np.random.Generator, tree: AirwayTree, config: TubeConfig
                    ) -> tuple[trimesh.Trimesh, frozenset[int]]:
     """A tube-model lumen of ``tree`` with its parameters drawn from ``config``, and the ids
@@ -170,4 +256,7 @@ def draw_tube_mesh(rng: np.random.Generator, tree: AirwayTree, config: TubeConfi
     gone = pruned_subtrees(rng, tree, config.prune_probability, config.prune_from_generation)
     cones = tree_cones(tree, spacing_mm=spacing, smoothing_mm=smoothing,
                        radius_factors=factors, radius_offset_mm=offset, leave_out=gone)
+    if config.grow_probability > 0:  # no draw otherwise: the copies stay as they were
+        cones += grown_airways(rng, tree, config.grow_probability, config.grow_from_generation,
+                               gone, radius_offset_mm=offset)
     return cones_mesh(cones, step), gone

@@ -12,6 +12,7 @@ from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resa
 from app.pipeline.amapt._dataset_tubes import (
     TubeConfig,
     draw_tube_mesh,
+    grown_airways,
     pruned_subtrees,
     tree_cones,
 )
@@ -207,3 +208,39 @@ def test_a_pruned_tube_model_lacks_its_left_out_branches_and_its_frames_never_sh
                                               appearance=AppearanceConfig(enabled=False)))
     frames = [gen.frame(5, k) for k in range(4)]
     assert all(fr.pose.branch_id == 0 and not fr.labels.is_vis[1:3].any() for fr in frames)
+
+
+def test_grown_airways_continue_only_the_copys_leaves_past_their_ends():
+    tree = _y_tree()
+    rng = np.random.default_rng(0)
+    assert grown_airways(rng, tree, 0.0, 1) == ()  # off: nothing, and no draw
+    assert rng.random() == np.random.default_rng(0).random()
+    grown = grown_airways(np.random.default_rng(1), tree, 1.0, 1)
+    starts = {c.a for c in grown}
+    # every stem starts at a daughter's end (both are leaves), none at the trachea's
+    ends = {tuple(b.points[-1]) for b in tree.branches[1:]}
+    assert ends <= starts and tuple(tree.branches[0].points[-1]) not in starts
+    for b in tree.branches[1:]:
+        stem = [c for c in grown if c.a == tuple(b.points[-1])]
+        d = np.asarray(stem[0].b) - b.points[-1]
+        # onward: within the stem's bend of the leaf's last tangent, and narrower than the leaf
+        assert np.degrees(np.arccos(d @ b.tangents[-1] / np.linalg.norm(d))) <= 15.0 + 1e-6
+        assert stem[0].r_a < b.radii[-1]
+    tips = np.array([c.b for c in grown])
+    assert union_sdf(tips, _exact_y()).min() > 0  # everything grown lies past the plan's lumen
+    # a leaf with a built child does not grow; with its children left out it does
+    assert grown_airways(np.random.default_rng(1), tree, 1.0, 0, frozenset({1, 2}))[0].a == \
+        tuple(tree.branches[0].points[-1])
+    assert not grown_airways(np.random.default_rng(1), tree, 1.0, 2)  # too shallow to grow
+    # in a tube model the growth is lumen: open past the daughters' ends
+    cfg = TubeConfig(grow_probability=1.0, grow_from_generation=1, step_mm=(0.5, 0.5),
+                     radius_factor=(1.0, 1.0), wall_offset_mm=(0.0, 0.0))
+    mesh, gone = draw_tube_mesh(np.random.default_rng(2), tree, cfg)
+    assert gone == frozenset() and mesh.is_watertight
+    sdf = mesh_signed_distance(mesh.vertices, mesh.faces)
+    past = [b.points[-1] + 4.0 * b.tangents[-1] for b in tree.branches[1:]]
+    assert sdf(np.array(past)).max() < 0  # 4 mm past each plan leaf's end: inside the lumen
+    plain, _ = draw_tube_mesh(np.random.default_rng(2), tree, replace(cfg, grow_probability=0.0))
+    assert mesh_signed_distance(plain.vertices, plain.faces)(np.array(past)).min() > 0
+    with pytest.raises(ValueError, match="grow_probability"):
+        TubeConfig(grow_probability=1.5)
