@@ -15,6 +15,9 @@
 Two ways to run it, with the same code:
 
 - real time: :meth:`start` runs ticks on a control thread and a separate watchdog thread;
+  ``clock`` is the devices' clock: monotonic wall time with hardware, the world's clock in a
+  simulation that runs in real time (:class:`~app.devices.sim.world.RealTimeDriver`, whose
+  world waits for a slow perceiver, and so does the watchdog's time);
 - stepped (headless simulation, tests): the caller advances the simulated world and calls
   :meth:`tick`; ``clock`` is then the simulation's clock and the watchdog check runs in each tick.
 
@@ -24,7 +27,9 @@ Safety behaviour
   prediction for ``watchdog_s`` (200 ms) stops the robot (``Robot.stop()``) and puts the
   autopilot in ``stopped`` (armed by the first frame after driving begins; no frame at all
   within ``startup_grace_s`` stops it too); it is checked every ``watchdog_poll_s`` on its
-  own thread, so a perceiver that hangs cannot hold it up. If a fresh frame and prediction
+  own thread, so a perceiver that hangs cannot hold it up (in a simulated world that waits
+  for perception the world and the watchdog's clock wait with it, for at most the driver's
+  ``max_wait_s`` of wall time; the robot does not move meanwhile). If a fresh frame and prediction
   come within ``watchdog_recover_s`` (a transient stall) it resumes by itself, recorded;
   after longer, the operator resumes. An emergency stop never resumes by itself.
 - *Emergency stop*: :meth:`emergency_stop` may be called from any thread; it calls
@@ -154,7 +159,8 @@ class Autopilot:
         A :class:`~app.sessions.SessionRecorder` (or anything with its ``record_*`` methods),
         or None to record nothing.
     clock
-        Monotonic seconds: ``time.monotonic`` in real time, the simulation's clock when stepped.
+        Monotonic seconds: ``time.monotonic`` with hardware, the simulated world's clock in
+        simulation (real-time or stepped).
     """
 
     def __init__(self, camera: Camera, tracker: Tracker, robot: Robot, tree: AirwayTree,

@@ -148,6 +148,9 @@ class SimBackend:
         self.camera_px = int(camera_px)
         if pace_hz is not None and not pace_hz > 0:
             raise ValueError(f"pace_hz must be positive or None, got {pace_hz}")
+        if pace_hz is not None and camera_rate_hz < pace_hz:
+            raise ValueError(f"camera_rate_hz {camera_rate_hz:g} is below pace_hz {pace_hz:g}: "
+                             "the world would wait for frames its camera never renders")
         self.pace_hz = pace_hz
         self.models_root = Path(models_root) if models_root is not None else (
             cache_root() / "models")
@@ -158,13 +161,27 @@ class SimBackend:
     def pace_for(self, speed: float) -> float | None:
         """The world's pace at ``speed``: ``pace_hz``, or, when faster than real time, at most
         what the autopilot's control loop (30 frames per wall second) can take, so that a
-        quicker demo is not held to the wall clock by its polling; None: not paced."""
+        quicker demo is not held to the wall clock by its polling; None: not paced.
+
+        Never below :meth:`safe_pace_hz`: the world may run one window of ``1 / pace`` past
+        the frame the autopilot last took, so the prediction it steers by can be two windows
+        and one camera period old, and that must stay inside the watchdog's limit (else a 4 x
+        demo with a perceiver of uneven speed stops the robot again and again)."""
         if self.pace_hz is None:
             return None
         from app.autopilot import AutopilotConfig
 
         polls_per_sim_s = 1.0 / (AutopilotConfig().control_period_s * speed)
-        return min(self.pace_hz, polls_per_sim_s)
+        return min(self.pace_hz, max(polls_per_sim_s, self.safe_pace_hz()))
+
+    def safe_pace_hz(self) -> float:
+        """The slowest pace at which a prediction (at most two pacing windows and one camera
+        period old) stays a tenth inside the autopilot's watchdog limit; ``pace_hz`` itself
+        when the camera is too slow for any."""
+        from app.autopilot import AutopilotConfig
+
+        room = 0.9 * AutopilotConfig().watchdog_s - 1.0 / self.camera_rate_hz
+        return 2.0 / room if room > 0 else float(self.pace_hz or 0.0)
 
     def start_weights(self, cfg: PatientTrainingConfig) -> str | None:
         """The weights a patient training starts from: ``cfg.init_weights`` when set, else the

@@ -203,19 +203,32 @@ def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, f
         assert gaps.max() > 0.25
 
 
-def test_the_pace_gives_way_to_the_control_loop_only_faster_than_real_time(tmp_path):
+def test_the_pace_gives_way_to_the_control_loop_only_as_far_as_the_watchdog_allows(tmp_path):
     from app.survey import SurveyConfig
     from app.workflow_backend import PACE_HZ, SimBackend
 
     assert PACE_HZ == SurveyConfig.camera_rate_hz  # the rate the benchmarked surveys perceive at
     backend = SimBackend(tmp_path / "absent.pt")
     assert backend.pace_for(1.0) == backend.pace_for(0.25) == PACE_HZ
-    # at 4 x the 30 Hz control loop takes 7.5 frames per simulated second at most: held to
-    # 15 the world could not go faster than 2 x
-    assert backend.pace_for(4.0) == pytest.approx(7.5)
+    # at 4 x the 30 Hz control loop takes 7.5 frames per simulated second at most, but the
+    # pace stays where a prediction (two windows and a camera period old at worst) is still
+    # inside the watchdog's limit
+    from app.autopilot import AutopilotConfig
+
+    watchdog = AutopilotConfig().watchdog_s
+    for speed in (2.0, 3.0, 4.0, 8.0):
+        pace = backend.pace_for(speed)
+        assert 2.0 / pace + 1.0 / backend.camera_rate_hz <= 0.9 * watchdog + 1e-9
+        assert pace <= PACE_HZ
+    assert backend.pace_for(4.0) == pytest.approx(backend.safe_pace_hz())
+    assert backend.safe_pace_hz() < PACE_HZ
+    fast_camera = SimBackend(tmp_path / "absent.pt", camera_rate_hz=60.0)
+    assert fast_camera.pace_for(8.0) == pytest.approx(2.0 / (0.9 * watchdog - 1.0 / 60.0))
     assert SimBackend(tmp_path / "absent.pt", pace_hz=None).pace_for(4.0) is None
     with pytest.raises(ValueError, match="pace_hz"):
         SimBackend(tmp_path / "absent.pt", pace_hz=0.0)
+    with pytest.raises(ValueError, match="camera_rate_hz 10 is below pace_hz 15"):
+        SimBackend(tmp_path / "absent.pt", camera_rate_hz=10.0)
 
 
 def test_model_trained_for_this_patient_in_the_background(tmp_path, phantom_dir, fast_plan):

@@ -300,11 +300,11 @@ def drive_markdown(d: DriveView | None) -> str:
             f"{', '.join(d.landmarks_reached) or 'none'}")
     ended = d.state in ("done", "aborted")
     if d.real_time_factor is not None and d.real_time_factor < 0.9:
-        text += (f"\n\nThe simulated world {'ran' if ended else 'runs'} at "
-                 f"{d.real_time_factor * d.speed:.2f} x real time (asked: {d.speed:g} x): it "
-                 "waits for the autopilot, which this machine cannot run as often per "
-                 "simulated second as the drive needs at that speed (times are simulated "
-                 "seconds)")
+        text += (f"\n\nThe simulated world {'ran' if ended else 'has run'} at "
+                 f"{d.real_time_factor * d.speed:.2f} x real time on average (asked: "
+                 f"{d.speed:g} x): it waits for the autopilot, which this machine cannot run "
+                 "as often per simulated second as the drive needs at that speed, or the "
+                 "machine cannot simulate it faster (times are simulated seconds)")
     if d.reason:
         text += f"\n\n{'Outcome' if d.state == 'done' else 'Reason'}: {d.reason}"
     return text

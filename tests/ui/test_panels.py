@@ -24,7 +24,7 @@ def test_the_drive_line_says_where_it_is_and_what_it_reached():
 def test_a_world_that_waits_for_perception_says_its_pace():
     assert "real time" not in drive_markdown(_drive(real_time_factor=0.97))  # kept up
     slow = drive_markdown(_drive(real_time_factor=0.1, speed=2.0))
-    assert "runs at 0.20 x real time (asked: 2 x): it waits for the autopilot" in slow
+    assert "has run at 0.20 x real time on average (asked: 2 x): it waits for the autopilot" in slow
     assert "simulated seconds" in slow
     done = drive_markdown(_drive(state="done", real_time_factor=0.15,
                                  reason="every landmark reached"))

@@ -212,12 +212,14 @@ class _SimCamera:
 
     def read(self, timeout_s: float = 1.0) -> CameraFrame | None:
         """The newest frame not read yet (older unread ones are dropped, as a grabber does)."""
-        frames = self.__world._frames
-        if not frames or frames[-1].index == self.__last:
-            return None
-        frame = frames[-1]
-        self.__last = frame.index
-        self.__world._read_t = self.__world.t_s
+        world = self.__world
+        with world._lock:  # the frame and the moment it was taken, with no step between
+            frames = world._frames
+            if not frames or frames[-1].index == self.__last:
+                return None
+            frame = frames[-1]
+            self.__last = frame.index
+            world._read_t = world._t
         return frame
 
     def stop(self) -> None: ...
@@ -339,10 +341,11 @@ class RealTimeDriver:
             raise RuntimeError("the driver is already running")
         self._stop.clear()
         wall0, sim0 = self._clock(), self.world.t_s
+        held0 = self.dropped_s + self.waited_s  # a restart does not hold the world for these
 
         def run() -> None:
             while not self._stop.is_set():
-                self.tick(wall0 + (self.dropped_s + self.waited_s) / self.speed, sim0)
+                self.tick(wall0 + (self.dropped_s + self.waited_s - held0) / self.speed, sim0)
 
         self._thread = threading.Thread(target=run, name="spreg-sim", daemon=True)
         self._thread.start()

@@ -294,6 +294,32 @@ def test_a_stalled_traversal_does_not_hold_the_world(anatomy):
     assert world.t_s == pytest.approx(0.35)  # 0.25 s at once, the catch-up limit
 
 
+def test_a_restarted_driver_does_not_hold_the_world_for_time_dropped_before(anatomy):
+    import time as _time
+
+    from app.devices.sim.world import RealTimeDriver
+
+    world = SimWorld(anatomy, SimConfig(with_camera=False))
+    now = [0.0]
+    driver = RealTimeDriver(world, clock=lambda: now[0], sleep=lambda s: _time.sleep(0.001))
+
+    def until(t_s: float) -> None:
+        deadline = _time.monotonic() + 5.0
+        while abs(world.t_s - t_s) > 1e-6 and _time.monotonic() < deadline:
+            _time.sleep(0.005)
+        assert world.t_s == pytest.approx(t_s)
+
+    driver.start()
+    now[0] = 2.0  # a 2 s stall: 0.25 s caught up, 1.75 s dropped
+    until(0.25)
+    driver.stop()
+    assert driver.dropped_s == pytest.approx(1.75)
+    driver.start()  # from the world's 0.25 s at wall 2.0
+    now[0] = 2.2
+    until(0.45)  # runs on in real time, not frozen for the 1.75 s dropped before
+    driver.stop()
+
+
 def test_pacing_needs_a_camera_at_least_as_fast(anatomy):
     from app.devices.sim.world import RealTimeDriver
 
