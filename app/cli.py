@@ -191,6 +191,10 @@ def cmd_export(args: argparse.Namespace) -> int:
                          "Slicer over OpenIGTLink (PLUS), 'file' when EM data are loaded from "
                          "LPS files")
     result = export.read_registration_result(args.result)
+    if result.metadata.confidence == "low" and not args.allow_low_confidence:
+        raise ValueError(f"{args.result} holds a low-confidence registration (its 'reasons' "
+                         "say why): check it before a navigation system uses it, and pass "
+                         "--allow-low-confidence to export it anyway")
     ct_T_em = result.ct_T_em
     now = datetime.now(UTC)
     meta = replace(result.metadata, created=result.metadata.created
@@ -677,6 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("json", "tfm", "slicer-ras", "dicom-reg", "igtl"))
     p.add_argument("--out", type=Path, metavar="PATH", help="file to write (not for igtl)")
     p.add_argument("--overwrite", action="store_true", help="replace PATH if it exists")
+    p.add_argument("--allow-low-confidence", action="store_true",
+                   help="export a registration its quality report flags as low confidence "
+                        "(refused otherwise: 'spreg register' exits 3 for those)")
     p.add_argument("--ct", type=Path, metavar="CT_PATH",
                    help="the registered CT: its UIDs go into the export (dicom-reg needs it)")
     p.add_argument("--series-uid", help="SeriesInstanceUID to load when CT_PATH has several")

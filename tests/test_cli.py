@@ -65,18 +65,30 @@ def test_sim_picture(tmp_path, capsys):
     assert "virtual bronchoscopy" in capsys.readouterr().out
 
 
-def _export_result(tmp_path):
+def _export_result(tmp_path, confidence="high"):
     """A RESULT.json as `spreg register` writes it, and its ct_T_em."""
     import json
 
     from app.pipeline.transforms import make_transform, rotation_about_axis
 
     ct_T_em = make_transform(rotation_about_axis([0.3, 1.0, -0.2], 1.2), [5.0, -60.5, 210.0])
-    path = tmp_path / "result.json"
+    path = tmp_path / f"result-{confidence}.json"
     path.write_text(json.dumps({"ct_T_em": ct_T_em.tolist(), "from_frame": "em",
                                 "to_frame": "ct", "units": "mm", "coordinate_system": "LPS",
-                                "rms_mm": 1.8, "confidence": "high"}))
+                                "rms_mm": 1.8, "confidence": confidence}))
     return path, ct_T_em
+
+
+def test_export_refuses_a_low_confidence_registration_unless_told(tmp_path, capsys):
+    from app.pipeline.export import read_transform_json
+
+    result, _ = _export_result(tmp_path, confidence="low")
+    out = tmp_path / "t.json"
+    assert main(["export", str(result), "--out", str(out), "--format", "json"]) == 2
+    assert "low-confidence" in capsys.readouterr().err and not out.exists()
+    assert main(["export", str(result), "--out", str(out), "--format", "json",
+                 "--allow-low-confidence"]) == 0
+    assert read_transform_json(out).metadata.confidence == "low"
 
 
 def test_export_files(tmp_path, capsys):

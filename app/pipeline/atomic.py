@@ -10,6 +10,7 @@ engineers who review them.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -49,10 +50,24 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return write_bytes_atomic(path, text.encode("utf-8"))
 
 
+def _finite(obj: object) -> object:
+    """``obj`` with every non-finite float (NaN, +-inf) replaced by None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
 def write_json_atomic(path: str | os.PathLike, obj: object, *, indent: int | None = None) -> Path:
-    """Serialise ``obj`` as JSON and write it atomically."""
+    """Serialise ``obj`` as standard JSON and write it atomically. JSON has no NaN or
+    infinity: non-finite floats are written as ``null`` (Python's ``NaN`` and ``Infinity``
+    would make a file that strict parsers refuse)."""
     sep = (",", ":") if indent is None else (",", ": ")
-    return write_text_atomic(path, json.dumps(obj, indent=indent, separators=sep))
+    return write_text_atomic(path, json.dumps(_finite(obj), indent=indent, separators=sep,
+                                              allow_nan=False))
 
 
 @contextmanager

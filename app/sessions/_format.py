@@ -173,10 +173,11 @@ class PredictionRecord:
 
     @classmethod
     def from_json(cls, d: Mapping) -> PredictionRecord:
-        return cls(t_s=float(d["t"]), frame_index=int(d["frame"]),
-                   visible={int(k): float(v) for k, v in d.get("visible", {}).items()},
+        # the writer stores non-finite numbers as null (JSON has no NaN): read them as NaN
+        return cls(t_s=_nan_if_none(d["t"]), frame_index=int(d["frame"]),
+                   visible={int(k): _nan_if_none(v) for k, v in d.get("visible", {}).items()},
                    reference_points_cam_mm={
-                       int(k): tuple(float(c) for c in v)
+                       int(k): tuple(_nan_if_none(c) for c in v)
                        for k, v in d.get("reference_points_cam_mm", {}).items()},
                    target_id=None if d.get("target_id") is None else int(d["target_id"]),
                    steering={str(k): _nan_if_none(v) for k, v in d.get("steering", {}).items()},
@@ -201,7 +202,8 @@ class Event:
 
     @classmethod
     def from_json(cls, d: Mapping) -> Event:
-        return cls(t_s=float(d["t"]), kind=str(d["kind"]), message=str(d.get("message", "")),
+        return cls(t_s=_nan_if_none(d["t"]), kind=str(d["kind"]),
+                   message=str(d.get("message", "")),
                    data=dict(d.get("data") or {}))
 
 

@@ -131,8 +131,8 @@ class SessionIndex:
                 continue
             try:
                 entries.append(self._entry(sub))
-            except SessionError as e:
-                logger.warning("not indexed: %s", e)
+            except (SessionError, ValueError, TypeError) as e:  # one bad folder, not all
+                logger.warning("not indexed: %s: %s", sub, e)
         with self._write() as con:
             con.execute("DELETE FROM sessions")
             for e in entries:
@@ -199,7 +199,9 @@ class SessionIndex:
 
     def _entry(self, folder: Path) -> SessionEntry:
         meta = read_session_json(folder)
-        summary = meta.get("summary") or {}
+        summary = meta.get("summary")
+        if not isinstance(summary, dict):  # an odd summary leaves its columns empty
+            summary = {}
         rms = _num(summary.get("rms_mm"))
         if rms is None:
             rms = _registration_rms(folder)
@@ -211,6 +213,8 @@ class SessionIndex:
         landmarks = summary.get("landmarks_reached")
         if isinstance(landmarks, list):
             landmarks = len(landmarks)
+        else:  # a count or a list of names; anything else is not indexed
+            landmarks = _num(landmarks)
         return SessionEntry(
             session_id=str(meta.get("session_id") or folder.name),
             folder=shown.as_posix(),

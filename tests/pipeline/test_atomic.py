@@ -50,3 +50,17 @@ def test_a_failed_folder_leaves_nothing(tmp_path):
         (d / "a.txt").write_text("a")
         raise RuntimeError("stop")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_json_is_written_without_nan_or_infinity(tmp_path):
+    import json
+    import math
+
+    path = write_json_atomic(tmp_path / "r.json", {"rms_mm": math.inf, "q": {"a": [math.nan, 1.5]},
+                                                   "t": (-math.inf, 2)}, indent=1)
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    doc = json.loads(path.read_text(), parse_constant=refuse)  # a strict parser reads it
+    assert doc == {"rms_mm": None, "q": {"a": [None, 1.5]}, "t": [None, 2]}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import threading
 from pathlib import Path
@@ -62,6 +63,19 @@ def test_rebuild_from_folders(tmp_path: Path) -> None:
     assert by_id["y"].status == Status.ABORTED
     (tmp_path / "sessions.db").unlink()
     assert SessionIndex(tmp_path).rebuild() == 2  # losing the database loses nothing
+    # a session whose summary holds odd values is indexed without them, not refused
+    record_synthetic(tmp_path / "odd", seconds=0.2)
+    meta = json.loads((tmp_path / "odd" / "session.json").read_text())
+    meta["summary"]["landmarks_reached"] = "RB1"
+    (tmp_path / "odd" / "session.json").write_text(json.dumps(meta))
+    record_synthetic(tmp_path / "odder", seconds=0.2)
+    meta = json.loads((tmp_path / "odder" / "session.json").read_text())
+    meta["summary"] = ["not", "a", "mapping"]
+    (tmp_path / "odder" / "session.json").write_text(json.dumps(meta))
+    assert index.rebuild() == 4
+    by_id = {e.session_id: e for e in index.list()}
+    assert by_id["odd"].landmarks_reached is None and by_id["odd"].rms_mm == 1.25
+    assert by_id["odder"].outcome == Status.COMPLETE and by_id["odder"].rms_mm is None
 
 
 def test_two_threads_at_once(tmp_path: Path) -> None:

@@ -146,6 +146,22 @@ def test_status_on_start_and_close_and_closed_recorder_refuses(tmp_path: Path) -
         rec.record_frame(CameraFrame(0.0, frame_image(0), 0))
 
 
+def test_non_finite_numbers_read_back_as_nan(tmp_path: Path) -> None:
+    from app.sessions import PredictionRecord
+
+    with SessionRecorder(tmp_path / "s", SessionMeta("c"), clock=lambda: 1.0) as rec:
+        rec.record_prediction(PredictionRecord(
+            t_s=0.5, frame_index=3, visible={4: math.nan, 5: 0.9},
+            reference_points_cam_mm={5: (1.0, math.nan, 2.0)}, steering={"pitch": math.inf}))
+        rec.record_event("state", "driving", t_s=math.nan)
+    s = load_session(tmp_path / "s")  # stored as null (JSON has no NaN), read back as NaN
+    (p,) = s.predictions
+    assert math.isnan(p.visible[4]) and p.visible[5] == 0.9
+    assert p.reference_points_cam_mm[5][0] == 1.0 and math.isnan(p.reference_points_cam_mm[5][1])
+    assert math.isnan(p.steering["pitch"])
+    assert math.isnan(s.events[0].t_s) and s.events[0].kind == "state"
+
+
 def test_bad_arguments(tmp_path: Path) -> None:
     with pytest.raises(SessionError, match="case_id"):
         SessionMeta("  ")
