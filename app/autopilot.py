@@ -197,6 +197,10 @@ class Autopilot:
         self._teleop_at = -math.inf
         self._driving_since = -math.inf
         self._finished = threading.Event()
+        # set by an emergency stop before it stops the robot, cleared by resume: no command is
+        # sent meanwhile, and a tick that meets the robot's latch does not end the survey
+        self._estop_pending = threading.Event()
+        self._estop_reason: str | None = None  # an emergency stop pressed before begin()
         self._quit = threading.Event()
         self._threads: list[threading.Thread] = []
 
@@ -212,6 +216,8 @@ class Autopilot:
             self._t0 = now
             self._driving_since = now
             self._state = AutopilotState.RUNNING
+            if self._estop_pending.is_set():  # pressed before the start: start stopped
+                self._state, self._reason = AutopilotState.STOPPED, self._estop_reason
         self._event("start", f"route {self.route.describe()}")
 
     def start(self) -> None:
@@ -239,6 +245,7 @@ class Autopilot:
                 raise RuntimeError(f"cannot resume while {self._state}")
             if self._state == AutopilotState.STOPPED:
                 self.robot.resume()
+            self._estop_pending.clear()
             self._watchdog_at = None
             self._state = AutopilotState.RUNNING
             self._reason = None
@@ -251,12 +258,15 @@ class Autopilot:
 
     def emergency_stop(self, reason: str = "emergency stop") -> None:
         """Stop the robot at once (safe from any thread); :meth:`resume` or :meth:`stop` next."""
+        self._estop_pending.set()  # before the robot: a tick sending now sends nothing
         try:
             self.robot.stop()
         finally:
             with self._lock:
                 self._watchdog_at = None  # an emergency stop never resumes by itself
-                if self._state not in AutopilotState.FINISHED:
+                if self._state == AutopilotState.IDLE:
+                    self._estop_reason = reason  # begin() starts stopped
+                elif self._state not in AutopilotState.FINISHED:
                     self._state = AutopilotState.STOPPED
                     self._reason = reason
         self._event("estop", reason)
@@ -342,6 +352,8 @@ class Autopilot:
             try:
                 self._tick()
             except DeviceError as e:
+                if self._estop_pending.is_set():  # the robot latched by an emergency stop:
+                    return  # stopped, not failed; the operator resumes or stops
                 self._finish(AutopilotState.ABORTED, f"device error: {e}", estop=True)
             except Exception as e:  # a perceiver or controller bug must not leave it driving
                 logger.exception("autopilot tick failed")
@@ -494,7 +506,10 @@ class Autopilot:
                             float(np.clip(cmd.yaw_rad, -b_max, b_max)))
 
     def _send(self, cmd: RobotCommand) -> None:
-        """Send a command (the caller holds ``_lock``); recorded with the robot's time."""
+        """Send a command (the caller holds ``_lock``); recorded with the robot's time.
+        Nothing is sent while an emergency stop is in force."""
+        if self._estop_pending.is_set():
+            return
         self.robot.command(cmd)
         self._last_cmd = cmd
         t = self._robot_state.t_s if self._robot_state is not None else self._clock()

@@ -23,6 +23,7 @@ done / failed, progress 0..1, a message, and an error with a hint). Rules:
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import tempfile
@@ -48,6 +49,8 @@ from app.workflow_backend import Backend, DeviceSet, SimBackend
 from app.workflow_export import FORMATS, ExportFile, export_file
 from app.workflow_review import Review
 from app.workflow_views import SlicePlane, attention_view, path_error_series, slice_planes
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "DriveView",
@@ -500,17 +503,50 @@ class Workflow:
             return
         ap = self._autopilot
         self._set(Step.DRIVE, message="driving")
-        while not ap.wait(0.2):
-            st = ap.status()
-            if st.state == "stopped":  # emergency stop or watchdog: the operator decides
-                self._set(Step.DRIVE, progress=float(st.progress),
-                          message="robot stopped", error=st.reason or "robot stopped",
-                          hint="Resume to continue the survey, or Stop to end it and register "
-                               "what was recorded")
-            else:
-                self._set(Step.DRIVE, progress=float(st.progress), error=None, hint="",
-                          message=f"{st.state}: {st.mode} toward {st.target_name}")
-        self._finish_drive()
+        try:
+            while not ap.wait(0.2):
+                st = ap.status()
+                if st.state == "stopped":  # emergency stop or watchdog: the operator decides
+                    self._set(Step.DRIVE, progress=float(st.progress),
+                              message="robot stopped", error=st.reason or "robot stopped",
+                              hint="Resume to continue the survey, or Stop to end it and "
+                                   "register what was recorded")
+                else:
+                    self._set(Step.DRIVE, progress=float(st.progress), error=None, hint="",
+                              message=f"{st.state}: {st.mode} toward {st.target_name}")
+            self._finish_drive()
+        except Exception as e:  # never leave the step running: the workflow would be stuck
+            logger.exception("the drive failed")
+            self._drive_failed(e)
+
+    def _drive_failed(self, error: Exception) -> None:
+        """After an unexpected error in a running or ending drive: the robot stopped and
+        the devices closed (each as far as it goes), the samples kept for registration, the
+        step failed."""
+        ap, dev = self._autopilot, self._devices
+        reason = f"the drive failed: {error}"
+        for action in (lambda: ap.emergency_stop(reason), lambda: ap.close(),
+                       lambda: dev.robot.stop() if dev is not None and dev.robot else None):
+            try:
+                action()
+            except Exception:  # noqa: PERF203 - best effort, one after the other
+                logger.exception("while stopping a failed drive")
+        try:
+            traj = list(ap.trajectory())
+        except Exception:
+            traj = list(self._trajectory or [])
+        with self._lock:
+            self._trajectory = traj
+        if self._outcome is None:
+            self._outcome = ("aborted", reason, {"outcome": "aborted", "n_em_samples": len(traj)})
+        try:
+            if dev is not None:
+                dev.close()
+        except Exception:
+            logger.exception("while closing the devices of a failed drive")
+        self._set(Step.DRIVE, status=StepStatus.FAILED, message=f"failed: {error}",
+                  error=reason, hint="the robot is stopped; register with the samples recorded "
+                                     "so far, or start the drive again")
 
     def _open_drive(self) -> None:
         plan = self._plan
@@ -530,10 +566,10 @@ class Workflow:
             self._recorder, self._session_folder, self._autopilot = rec, folder, ap
             estop, stop = self._estop, self._stop_request
         rec.record_event("workflow", "drive started", {"speed": self._speed})
-        ap.start()
-        if estop is not None:  # pressed while the devices were opening
+        if estop is not None:  # pressed while the devices were opening: it starts stopped
             ap.emergency_stop(estop)
-        elif stop is not None:
+        ap.start()
+        if estop is None and stop is not None:
             ap.stop(stop)
 
     def _finish_drive(self) -> None:
@@ -680,25 +716,32 @@ class Workflow:
             return (f"RMS {q.rms_mm:.2f} mm, confidence {q.confidence}, "
                     f"{100 * q.inlier_fraction:.0f} % inliers: accept or reject")
 
-        with self._lock:
+        with self._lock:  # refused while busy before the accepted one is cleared
+            self._require_idle("register")
             self._registration, self._reg_state = None, "none"
-        self._background(Step.REGISTER, work)
+            self._background(Step.REGISTER, work)
 
     def accept_registration(self, client: Client) -> None:
         self.control.check(client)
         self._pending_registration("accept")
-        with self._lock:
-            self._reg_state = "accepted"
         view = self._registration_view()
         folder, rec = self._session_folder, self._recorder
-        if folder is not None:
+        if folder is not None:  # saved first: an accepted registration is always on disk
             from app.pipeline.registration_io import result_to_dict
 
             doc = result_to_dict(self._registration, software=f"spreg {__version__}",
                                  inputs={"session": folder.name})
             doc["accepted"] = True
             doc["target_error_mm"] = view.target_error_mm
-            write_session_result(folder, "registration", doc)
+            try:
+                write_session_result(folder, "registration", doc)
+            except (OSError, ValueError) as e:
+                raise WorkflowError(f"cannot accept: the registration could not be saved "
+                                    f"in {folder} ({e})", "free disk space or check the "
+                                    "sessions folder, then accept again") from e
+        with self._lock:
+            self._reg_state = "accepted"
+        if folder is not None:
             if rec is not None and not rec.closed:
                 rec.record_event("registration", "accepted", {"rms_mm": view.rms_mm})
             self._end_session({"rms_mm": view.rms_mm, "target_error_mm": view.target_error_mm,

@@ -70,23 +70,36 @@ class ManualRecording:
         self._thread.start()
 
     def _loop(self) -> None:
-        while not self._stop.is_set():
-            samples = self.tracker.read()
-            frame = self.camera.read(timeout_s=self.poll_s) if self.camera else None
+        try:
+            while not self._stop.is_set():
+                self._poll()
+        except Exception as e:  # a lost device or a failed write ends the recording
+            reason = f"device error: {e}"
             with self._lock:
-                recording = self._state == "running"
-                if recording:
-                    self._samples.extend(samples)
-                if frame is not None:
-                    self._last_frame = frame
-            if recording and self.recorder is not None:
-                for s in samples:
-                    self.recorder.record_em(s)
-                if frame is not None:
-                    self.recorder.record_frame(frame)
-            if frame is None:
-                time.sleep(self.poll_s)
-        self._done.set()
+                self._state, self._reason = "aborted", reason
+            try:
+                self._event("aborted", reason)
+            except Exception:  # the recorder may be what failed
+                pass
+        finally:
+            self._done.set()  # the workflow waits on this: it must always come
+
+    def _poll(self) -> None:
+        samples = self.tracker.read()
+        frame = self.camera.read(timeout_s=self.poll_s) if self.camera else None
+        with self._lock:
+            recording = self._state == "running"
+            if recording:
+                self._samples.extend(samples)
+            if frame is not None:
+                self._last_frame = frame
+        if recording and self.recorder is not None:
+            for s in samples:
+                self.recorder.record_em(s)
+            if frame is not None:
+                self.recorder.record_frame(frame)
+        if frame is None:
+            time.sleep(self.poll_s)
 
     def _event(self, kind: str, message: str) -> None:
         if self.recorder is not None and not getattr(self.recorder, "closed", False):

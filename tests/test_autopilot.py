@@ -169,6 +169,41 @@ def test_emergency_stop_from_another_thread_stops_at_once_and_nothing_is_sent_af
         ap.close()
 
 
+def test_an_emergency_stop_racing_a_tick_stops_the_survey_and_does_not_end_it():
+    ap, clock, _, rob, _ = make()
+    ap.begin()
+    run_ticks(ap, clock, 3)
+    n = len(rob.commands)
+    latch = rob.stop
+
+    def stop_then_a_tick():  # the control thread ticks between the latch and the state change
+        latch()
+        clock.t += 1 / 15
+        ap.tick()
+
+    rob.stop = stop_then_a_tick
+    ap.emergency_stop("pressed")
+    assert ap.state == AutopilotState.STOPPED and ap.status().reason == "pressed"
+    assert len(rob.commands) == n  # nothing sent to the latched robot, nothing failed
+    ap.resume()
+    run_ticks(ap, clock, 2)
+    assert ap.state == AutopilotState.RUNNING and len(rob.commands) > n
+
+
+def test_an_emergency_stop_before_the_start_starts_it_stopped():
+    ap, clock, _, rob, _ = make()
+    ap.emergency_stop("pressed while the devices opened")
+    assert rob.stopped.is_set()
+    ap.begin()
+    assert ap.state == AutopilotState.STOPPED
+    assert ap.status().reason == "pressed while the devices opened"
+    run_ticks(ap, clock, 3)
+    assert ap.state == AutopilotState.STOPPED and not rob.commands
+    ap.resume()
+    run_ticks(ap, clock, 2)
+    assert ap.state == AutopilotState.RUNNING and rob.commands
+
+
 def test_watchdog_stops_the_robot_when_frames_go_stale():
     ap, clock, cam, rob, _ = make(config=AutopilotConfig(watchdog_s=0.2))
     ap.begin()

@@ -745,3 +745,73 @@ def test_real_devices_record_a_manual_survey_and_register(tmp_path, phantom_dir,
             assert {"estop", "resume"} <= {e.kind for e in s.events}
     finally:
         server.stop()
+
+
+def test_a_lost_device_ends_a_manual_recording_instead_of_hanging_it():
+    from app.devices.base import DeviceError
+    from app.workflow_devices import ManualRecording
+
+    class LostTracker:
+        def read(self):
+            raise DeviceError("OpenIGTLink connection lost")
+
+    rec = ManualRecording(None, LostTracker(), poll_s=0.01)
+    rec.start()
+    assert rec.wait(5.0)  # the workflow waits on this: it comes
+    st = rec.status()
+    assert st.state == "aborted" and "connection lost" in st.reason
+    rec.close()
+
+
+def test_a_drive_that_fails_winding_up_fails_its_step_and_keeps_its_samples(
+        tmp_path, phantom_dir, fast_plan, monkeypatch):
+    wf = _wf(tmp_path, phantom_dir)
+    _to_model(wf, phantom_dir)
+
+    def broken_finish():
+        raise OSError("no space left on device")
+
+    monkeypatch.setattr(wf, "_finish_drive", broken_finish)
+    assert wf.start_drive(OP)
+    v = _wait(wf, Step.DRIVE, StepStatus.DONE, StepStatus.FAILED)
+    assert v.status is StepStatus.FAILED and "no space left" in v.error
+    assert wf.backend.robots[-1].stops >= 1  # the robot was stopped
+    wf.start_register(OP)  # not stuck: what was recorded still registers
+    v = _wait(wf, Step.REGISTER, StepStatus.DONE, StepStatus.FAILED)
+    assert v.status is StepStatus.DONE, v
+    assert wf.start_drive(OP)  # and a new drive may start
+    _wait(wf, Step.DRIVE, StepStatus.DONE, StepStatus.FAILED)
+
+
+def test_accept_saves_the_registration_first_and_register_keeps_it_while_busy(
+        tmp_path, phantom_dir, fast_plan, monkeypatch):
+    import threading
+
+    import app.workflow as workflow_module
+
+    wf = _wf(tmp_path, phantom_dir)
+    _to_model(wf, phantom_dir)
+    _drive_and_register(wf)
+    real_write = workflow_module.write_session_result
+
+    def full_disk(*args, **kwargs):
+        raise OSError("no space left on device")
+
+    monkeypatch.setattr(workflow_module, "write_session_result", full_disk)
+    with pytest.raises(WorkflowError, match="could not be saved"):
+        wf.accept_registration(OP)
+    assert wf.snapshot().registration.state == "pending"  # not accepted, not lost
+    with pytest.raises(WorkflowError):
+        wf.export_download(OP, "json")  # nothing to export that is not on disk
+    monkeypatch.setattr(workflow_module, "write_session_result", real_write)
+    wf.accept_registration(OP)
+    assert wf.snapshot().registration.state == "accepted"
+    # Register pressed while another step runs is refused before the accepted one is cleared
+    release = threading.Event()
+    wf._background(Step.EXPORT, lambda progress: "done" if release.wait(10) else "late",
+                   reset=False)
+    with pytest.raises(WorkflowError, match="still running"):
+        wf.start_register(OP)
+    release.set()
+    assert wf.wait_idle(10)
+    assert wf.snapshot().registration.state == "accepted" and wf.ct_T_em is not None

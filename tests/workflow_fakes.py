@@ -93,7 +93,8 @@ class ScriptedAutopilot:
 
     def start(self) -> None:
         self.starts += 1
-        self.status_.state = "running"
+        if self.status_.state != "stopped":  # as the real one: stopped before, starts stopped
+            self.status_.state = "running"
         threading.Thread(target=self._run, daemon=True).start()
 
     def _run(self) -> None:
