@@ -30,7 +30,9 @@ and turned about it in ``2 * roll_steps`` steps; without it, the principal axes 
 centerline are matched in the four proper ways, each turned about the main axis in
 ``roll_steps`` steps. All starts run ``coarse_iterations`` at once (batched) on a subsample of
 about ``coarse_points``; the ``refine_best`` best by a robust score (capped RMS plus orientation
-disagreement) run to convergence on about ``refine_points``, and the best of those runs to
+disagreement), each rotated by over ``distinct_deg`` from the better ones (near copies of one
+pose would leave no alternative to compare with), run to convergence on about
+``refine_points``, and the best of those runs to
 convergence on every point. The quality report (:mod:`app.pipeline.registration_quality`)
 includes the score gap to the best distinct hypothesis (rotated by over ``distinct_deg``).
 """
@@ -52,6 +54,7 @@ __all__ = [
     "RegistrationError",
     "RegistrationResult",
     "da_icp",
+    "distinct_poses",
     "prepare_trajectory",
     "principal_directions",
     "thin_trajectory",
@@ -201,6 +204,20 @@ def _score(residual: NDArray, d_or: NDArray, cap_mm: float = 10.0,
         + orientation_mm * np.mean(d_or, axis=-1)
 
 
+def distinct_poses(poses: NDArray, rank: NDArray, n: int, min_angle_rad: float) -> list[int]:
+    """Up to ``n`` indices of ``poses`` (4x4), in the order of ``rank`` (best first), each
+    rotated by more than ``min_angle_rad`` from every one taken before it; the best is always
+    the first."""
+    picked: list[int] = []
+    for i in rank:
+        r = poses[i][:3, :3]
+        if all(rotation_angle(r @ poses[j][:3, :3].T) > min_angle_rad for j in picked):
+            picked.append(int(i))
+            if len(picked) == n:
+                break
+    return picked
+
+
 def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
            centerline_directions: ArrayLike | None = None, *,
            trajectory_directions: ArrayLike | None = None,
@@ -285,7 +302,9 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
     coarse_opts = dict(opts, k=max(2, round(cfg.k_candidates * cfg.coarse_k_fraction)))
     coarse = icp_batch(coarse_target, b[coarse_b], vb[coarse_b], np.array(starts),
                        iterations=cfg.coarse_iterations, **coarse_opts)
-    order = np.argsort(_score(coarse["residual_mm"], coarse["d_or"]))[: cfg.refine_best]
+    order = distinct_poses(coarse["ct_T_em"],
+                           np.argsort(_score(coarse["residual_mm"], coarse["d_or"])),
+                           cfg.refine_best, np.radians(cfg.distinct_deg))
     # the best few run to convergence on a finer subsample; their scores rank the hypotheses
     mid_b = slice(None, None, max(1, len(b) // cfg.refine_points))
     mid = icp_batch(target, b[mid_b], vb[mid_b], coarse["ct_T_em"][order],

@@ -166,6 +166,13 @@ def test_signed_directions_and_a_full_report_on_a_good_survey(tree):
     covered = {b for b, mm in q.coverage_mm.items() if mm >= 10}
     assert visited <= covered and q.branches_beyond_trachea >= 7
     assert q.spread > 0.2 and q.converged and q.rotation_lever_mm > 10.0
+    # the alternatives are other fits, not copies of the best, and all fit far worse
+    from app.pipeline._icp_core import rotation_angle
+
+    best = res.hypotheses[0][1][:3, :3]
+    others = [rotation_angle(t[:3, :3] @ best.T) for _, t in res.hypotheses[1:]]
+    assert others and min(others) > np.radians(10)
+    assert 0.5 < q.hypothesis_gap_mm < np.inf
 
 
 def test_a_survey_of_the_trachea_alone_is_flagged_low_confidence(tree):
@@ -181,6 +188,16 @@ def test_a_survey_of_the_trachea_alone_is_flagged_low_confidence(tree):
     assert "straight line" in text and "rotation" in text
     # points at the carina may match the first millimetres of a main bronchus
     assert re.search(r"too few airways visited: [01] beyond the trachea", text)
+
+
+def test_the_starts_refined_are_distinct_poses():
+    from app.pipeline.registration import distinct_poses
+
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", 5, degrees=True).as_matrix()
+    poses = np.array([np.eye(4), turn, turn @ turn @ turn @ turn, np.eye(4)])  # 0, 5, 20, 0 deg
+    assert distinct_poses(poses, np.arange(4), 3, np.radians(10)) == [0, 2]
+    assert distinct_poses(poses, np.array([1, 0, 2, 3]), 2, np.radians(10)) == [1, 2]
 
 
 def test_the_rotation_lever_of_two_parallel_airways_is_their_half_distance():
