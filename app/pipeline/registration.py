@@ -285,7 +285,12 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
             raise RegistrationError(f"centerline branch ids must have shape ({len(c)},)")
     target = Target(c, vc, signed)
     if init_ct_T_em is not None:
-        starts = [np.asarray(init_ct_T_em, dtype=np.float64)]
+        from app.pipeline.export import ExportError, check_ct_T_em
+
+        try:  # a scaled or sheared start would come back as a non-rigid result
+            starts = [check_ct_T_em(init_ct_T_em, "init_ct_T_em", atol=1e-6)]
+        except ExportError as e:
+            raise RegistrationError(str(e)) from e
     elif trachea_ct is not None:
         starts = trachea_starts(b, np.asarray(trachea_ct, dtype=np.float64),
                                 2 * cfg.roll_steps) or axis_starts(b, c, cfg.roll_steps)

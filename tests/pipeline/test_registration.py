@@ -80,6 +80,15 @@ def test_noise_free_known_answer_from_a_nearby_start(tree):
     assert np.linalg.norm(back - survey, axis=1).max() < 0.5
 
 
+def test_a_start_that_is_not_rigid_is_refused(tree):
+    survey = _survey(tree)
+    c = tree.all_points()
+    for bad, why in ((np.diag([1.2, 1.2, 1.2, 1.0]), "orthonormal"),
+                     (np.full((4, 4), np.nan), "non-finite")):
+        with pytest.raises(RegistrationError, match=why):
+            da_icp(survey, c, init_ct_T_em=bad)
+
+
 def test_thinning_drops_nan_and_keeps_one_millimetre_spacing():
     p = np.zeros((10, 3))
     p[:, 0] = np.arange(10) * 0.4  # 0.4 mm steps
