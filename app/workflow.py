@@ -529,7 +529,7 @@ class Workflow:
                        lambda: dev.robot.stop() if dev is not None and dev.robot else None):
             try:
                 action()
-            except Exception:  # noqa: PERF203 - best effort, one after the other
+            except Exception:  # best effort, one after the other
                 logger.exception("while stopping a failed drive")
         try:
             traj = list(ap.trajectory())

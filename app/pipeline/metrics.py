@@ -147,8 +147,10 @@ def surface_offset_mm(vertices_ct: NDArray, true_signed_distance: Callable[[NDAr
     d = np.asarray(true_signed_distance(v), dtype=np.float64).reshape(-1)
     if d.shape != (len(v),):
         raise ValueError(f"true_signed_distance gave {d.shape} values for {len(v)} points")
-    generation = {b.id: b.generation for b in reference.branches}
-    g = np.array([generation[int(i)] for i in reference.nearest(v).branch_id])
+    generation = np.full(max(b.id for b in reference.branches) + 1, -1, dtype=np.int64)
+    for b in reference.branches:
+        generation[b.id] = b.generation
+    g = generation[reference.nearest(v).branch_id]
     out = []
     for k in range(max_generation + 1):
         dk = d[(g == k) & np.isfinite(d)]
