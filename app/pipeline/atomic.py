@@ -9,6 +9,7 @@ engineers who review them.
 
 from __future__ import annotations
 
+import glob
 import json
 import math
 import os
@@ -18,7 +19,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_dir", "write_bytes_atomic", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_dir", "restore_interrupted", "write_bytes_atomic", "write_json_atomic",
+           "write_text_atomic"]
 
 # The umask, read once at import (setting it is the only way to read it, and doing that later,
 # with the server's threads running, could let another thread create a file meanwhile).
@@ -70,18 +72,52 @@ def write_json_atomic(path: str | os.PathLike, obj: object, *, indent: int | Non
                                               allow_nan=False))
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # it exists but is not ours to signal
+        return True
+    return True
+
+
+def restore_interrupted(path: str | os.PathLike) -> bool:
+    """Put back a folder that an overwrite by :func:`atomic_dir` had moved aside when its
+    process died between its two renames (``path`` missing, ``.NAME.old-PID`` beside it).
+    The newest such folder of a process no longer running is restored; it returns whether
+    one was. Called by :func:`atomic_dir` itself; readers may call it before they give up."""
+    final = Path(path)
+    if final.exists() or not final.parent.is_dir():
+        return False
+    stale = []
+    for old in final.parent.glob(f".{glob.escape(final.name)}.old-*"):
+        pid = old.name.rsplit("-", 1)[-1]
+        if old.is_dir() and pid.isdigit() and not _pid_alive(int(pid)):
+            stale.append(old)
+    if not stale:
+        return False
+    os.replace(max(stale, key=lambda p: p.stat().st_mtime), final)
+    return True
+
+
 @contextmanager
 def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary folder that becomes ``path`` only if the block succeeds.
 
     On any exception the temporary folder is removed and ``path`` is left as it was.
-    With ``overwrite`` an existing ``path`` is replaced; otherwise it is an error.
+    With ``overwrite`` an existing ``path`` is replaced: it is renamed aside, the new folder
+    renamed in, and the old one deleted; should the process die between the two renames, the
+    next ``atomic_dir`` (or :func:`restore_interrupted`) on ``path`` puts the old one back.
+    Without ``overwrite`` an existing ``path`` is an error.
     """
     final = Path(path)
+    restore_interrupted(final)
     if final.exists() and not overwrite:
         raise FileExistsError(f"{final} already exists")
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    old: Path | None = None
     try:
         yield tmp
         os.chmod(tmp, DIR_MODE)
@@ -94,4 +130,6 @@ def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[
             os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.exists() and not final.exists():
+            os.replace(old, final)  # the new folder never arrived: the old one stays
         raise

@@ -33,7 +33,12 @@ from numpy.typing import NDArray
 from app import __version__
 from app.pipeline.airway_names import Landmark, name_branches
 from app.pipeline.airway_tree import AirwayTree
-from app.pipeline.atomic import atomic_dir, write_json_atomic, write_text_atomic
+from app.pipeline.atomic import (
+    atomic_dir,
+    restore_interrupted,
+    write_json_atomic,
+    write_text_atomic,
+)
 from app.pipeline.centerline import CenterlineConfig, extract_centerline_tree
 from app.pipeline.segmentation import SegmentationConfig, segment_airways
 from app.pipeline.sitk_io import from_sitk, to_sitk
@@ -196,8 +201,10 @@ def save_plan(plan: Plan, out_dir: str | os.PathLike, *, overwrite: bool = False
 
 
 def load_plan(plan_dir: str | os.PathLike) -> Plan:
-    """Read a plan folder written by :func:`save_plan`."""
+    """Read a plan folder written by :func:`save_plan` (one that a re-plan killed mid-rename
+    had moved aside is put back first)."""
     d = Path(plan_dir)
+    restore_interrupted(d)
     try:
         doc = json.loads((d / "plan.json").read_text())
     except (OSError, json.JSONDecodeError) as e:

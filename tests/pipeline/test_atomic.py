@@ -64,3 +64,56 @@ def test_json_is_written_without_nan_or_infinity(tmp_path):
 
     doc = json.loads(path.read_text(), parse_constant=refuse)  # a strict parser reads it
     assert doc == {"rms_mm": None, "q": {"a": [None, 1.5]}, "t": [None, 2]}
+
+
+def _dead_pid() -> int:
+    """A process id that no running process has (a child that has exited and been reaped)."""
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_an_overwrite_cut_between_its_renames_is_undone_by_the_next(tmp_path):
+    target = tmp_path / "plan"
+    with atomic_dir(target) as d:
+        (d / "tree.json").write_text("old")
+    # what a process killed after its first rename leaves: the old folder aside, none in place
+    os.replace(target, tmp_path / f".plan.old-{_dead_pid()}")
+    with pytest.raises(FileExistsError):  # restored first, so it is there to refuse
+        with atomic_dir(target) as d:
+            pass
+    assert (target / "tree.json").read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["plan"]
+
+
+def test_a_running_process_folder_aside_is_left_alone(tmp_path):
+    from app.pipeline.atomic import restore_interrupted
+
+    aside = tmp_path / f".plan.old-{os.getpid()}"  # this process: its overwrite is under way
+    aside.mkdir()
+    assert restore_interrupted(tmp_path / "plan") is False
+    assert aside.is_dir() and not (tmp_path / "plan").exists()
+
+
+def test_a_failed_second_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
+    target = tmp_path / "plan"
+    with atomic_dir(target) as d:
+        (d / "tree.json").write_text("old")
+    real_replace = os.replace
+    calls = []
+
+    def replace(src, dst):
+        calls.append((src, dst))
+        if len(calls) == 2:  # the new folder into place
+            raise OSError("disk gone")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(OSError, match="disk gone"), atomic_dir(target, overwrite=True) as d:
+        (d / "tree.json").write_text("new")
+    monkeypatch.undo()
+    assert (target / "tree.json").read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["plan"]
