@@ -4,22 +4,35 @@ Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the fi
 
 * The folder is scanned by :func:`app.pipeline._dicom_scan.scan_headers` (recursive; non-DICOM
   and DICOMDIR files are ignored, corrupt or truncated files are all listed in one refusal).
-* Files are grouped by SeriesInstanceUID. By default the CT series (Modality ``CT``) with the
-  most slices is taken and a note in :attr:`SeriesInfo.notes` says which one among how many.
-  ``series_uid`` picks one explicitly. Only CT Image Storage (single-frame) is supported.
-* All slices must share ImageOrientationPatient (1e-4), Rows/Columns and PixelSpacing.
+* Files are grouped by SeriesInstanceUID. By default a CT series (Modality ``CT``) is taken:
+  CT Image Storage first, then ORIGINAL/PRIMARY before DERIVED/SECONDARY (ImageType), then
+  the most slices; a series of only LOCALIZER, MIP or MINIP images is never taken by default
+  (only when ``series_uid`` names it). A note in :attr:`SeriesInfo.notes` says which one
+  among how many. Only CT Image Storage (single-frame) is supported.
+* Within the chosen series, LOCALIZER images and images of other SOP classes (a dose report
+  saved as Secondary Capture) are dropped with a note. The remaining slices must share
+  FrameOfReferenceUID and PatientID, else the series is refused as mixed content.
+* All slices must share ImageOrientationPatient (1e-4), Rows/Columns and PixelSpacing; the
+  value most slices carry is the reference and the refusal names the slices that differ.
   Slices are sorted by ``dot(ImagePositionPatient, normal)`` with ``normal = row x col``;
   InstanceNumber and file names are never used. Duplicate positions are refused.
 * Gantry tilt: when the step between slice positions is more than 0.5 degrees off the normal,
   or GantryDetectorTilt is not 0, the series is refused ("gantry tilt of X degrees; resampling
   tilted series is not supported"), since the voxel grid would be sheared.
-* A step over 1.5x the median is refused as missing slices; otherwise steps deviating from the
-  median by more than max(0.01 mm, 1 %) are refused as non-uniform spacing.
-* Pixel data is decoded by pydicom (which handles signed/unsigned PixelRepresentation); an
-  undecodable compressed transfer syntax is refused with its name, UID and what to install.
-  Per-slice RescaleSlope/RescaleIntercept (default 1/0) give HU, stored as int16 when every
-  rescale is integral and the values fit, float32 otherwise. A numeric attribute that is not
-  one finite number (RescaleSlope/Intercept, NumberOfFrames, Rows...) is refused as malformed.
+* A step over 1.5x the median is refused as missing slices; otherwise a slice position lying
+  more than max(0.075 mm, 2 % of the step) off the least-squares uniform grid is refused as
+  non-uniform spacing (positions written with 0.1 mm precision pass).
+* Pixel data is decoded by pydicom (which handles signed/unsigned PixelRepresentation). A
+  slice that fails to decode while a decoder is available, or whose decoding warns of a
+  pixel data length, padding or RLE segment problem, is corrupt (all are listed in one
+  refusal); a compressed transfer syntax with no decoder installed is refused with its name,
+  UID and what to install.
+* RescaleSlope and RescaleIntercept (Type 1 in CT Image Storage) must be present and not
+  empty on every slice (a series where only some slices carry them is refused as such), and
+  the slope must not be 0. They give HU, stored as int16 when every rescale is integral and
+  the values fit, float32 otherwise. A numeric attribute that is not one finite number
+  (RescaleSlope/Intercept, NumberOfFrames, Rows...) is refused as malformed. A volume with no
+  voxel below ``AIR_CHECK_HU`` (-500) is refused as not in Hounsfield units.
 
 The HU array is indexed ``[i, j, k]`` = (column, row, slice) and is a Fortran-ordered view of
 the decoded ``(slice, row, column)`` stack (no copy).
@@ -30,12 +43,15 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pydicom
 from numpy.typing import NDArray
 from pydicom.multival import MultiValue
+from pydicom.pixels import get_decoder
 from pydicom.uid import UID
 
 from app.pipeline._dicom_scan import (
@@ -46,7 +62,7 @@ from app.pipeline._dicom_scan import (
     scan_headers,
     transfer_syntax,
 )
-from app.pipeline.volume import CTLoadError, CTVolume, SeriesInfo
+from app.pipeline.volume import CTLoadError, CTVolume, SeriesInfo, check_air
 
 __all__ = ["load_dicom_series"]
 
@@ -57,6 +73,17 @@ SPACING_TOL_MM = 1e-4  # PixelSpacing
 DUPLICATE_TOL_MM = 1e-3  # slice positions closer than this are the same slice
 MAX_TILT_DEG = 0.5
 GAP_FACTOR = 1.5
+GRID_TOL_MM = 0.075  # a slice position may lie this far off the fitted uniform grid...
+GRID_TOL_FRACTION = 0.02  # ...or this fraction of the step, whichever is larger
+#: ImageType values of series never taken by default (only when named by ``series_uid``).
+EXCLUDED_IMAGE_TYPES = frozenset({"LOCALIZER", "MIP", "MINIP"})
+_RESCALE = ("RescaleSlope", "RescaleIntercept")
+#: pydicom warnings while decoding that mean the slice's pixel data cannot be trusted.
+_PIXEL_WARNING = re.compile(
+    r"excess padding|RLE segment|frames have been found|sufficient to contain|"
+    r"compressed pixel data matches|pixel data.*(short|truncat|missing)",
+    re.IGNORECASE,
+)
 _INFO_TEXT = {  # SeriesInfo field -> DICOM keyword (multi-values joined with a backslash)
     "modality": "Modality",
     "study_instance_uid": "StudyInstanceUID",
@@ -78,11 +105,23 @@ def _text(value: object) -> str:
     return str(value)
 
 
+def _is_empty(value: object) -> bool:
+    """Whether an attribute value is absent or empty (None, blank text, no values)."""
+    if value is None:
+        return True
+    if isinstance(value, str | bytes):
+        return not value.strip()
+    if isinstance(value, list | tuple | MultiValue):
+        return len(value) == 0
+    return False
+
+
 def _number(path: Path, value: object, keyword: str, default: float, kind: type = float) -> float:
-    """``kind(value or default)``; a CTLoadError naming the file when the attribute is not one
-    finite number (multi-valued, text, NaN...), not the bare TypeError/ValueError."""
+    """``kind(value)``, or ``default`` when the value is absent or empty; a CTLoadError naming
+    the file when the attribute is not one finite number (multi-valued, text, NaN...), not the
+    bare TypeError/ValueError."""
     try:
-        number = kind(value or default)
+        number = kind(default) if _is_empty(value) else kind(value)
         if math.isfinite(number):
             return number
     except (TypeError, ValueError, OverflowError):
@@ -90,18 +129,112 @@ def _number(path: Path, value: object, keyword: str, default: float, kind: type 
     raise CTLoadError(path, f"malformed {keyword} {value!r}")
 
 
+def _image_type(h: DicomHeader) -> tuple[str, ...]:
+    """ImageType values, upper case (empty when absent)."""
+    value = h.ds.get("ImageType")
+    if _is_empty(value):
+        return ()
+    values = value if isinstance(value, list | tuple | MultiValue) else [value]
+    return tuple(str(v).strip().upper() for v in values)
+
+
+def _is_localizer(h: DicomHeader) -> bool:
+    return "LOCALIZER" in _image_type(h)
+
+
+def _sop_class(h: DicomHeader) -> str:
+    return str(h.ds.get("SOPClassUID", CT_IMAGE_STORAGE))
+
+
+def _rel(folder: Path, path: Path) -> str:
+    """``path`` relative to ``folder`` where it lies inside (for notes)."""
+    try:
+        return str(path.relative_to(folder))
+    except ValueError:
+        return str(path)
+
+
 def _describe(uid: str, members: list[DicomHeader]) -> str:
     ds = members[0].ds
+    kind = "\\".join(_image_type(members[0]))
     return (
         f"{uid} ({_text(ds.get('Modality'))}, '{_text(ds.get('SeriesDescription'))}', "
-        f"{len(members)} slices)"
+        f"{kind + ', ' if kind else ''}{len(members)} slices)"
     )
+
+
+def _split_series(
+    members: list[DicomHeader],
+) -> tuple[list[DicomHeader], list[tuple[DicomHeader, str]]]:
+    """(images to load, [(dropped image, why)]): LOCALIZER images and other SOP classes are
+    dropped where CT Image Storage slices remain (else nothing is dropped: refused later)."""
+    keep = [h for h in members if _sop_class(h) == CT_IMAGE_STORAGE and not _is_localizer(h)]
+    if not keep:
+        return members, []
+    dropped = []
+    for h in members:
+        if _sop_class(h) != CT_IMAGE_STORAGE:
+            dropped.append((h, UID(_sop_class(h)).name))
+        elif _is_localizer(h):
+            dropped.append((h, "LOCALIZER"))
+    return keep, dropped
+
+
+def _type_score(members: list[DicomHeader]) -> float:
+    """ORIGINAL and PRIMARY score 1 each, an absent value 0.5, DERIVED/SECONDARY 0."""
+    values = _image_type(members[0])
+    score = 0.0
+    for i, wanted in enumerate(("ORIGINAL", "PRIMARY")):
+        value = values[i] if len(values) > i else ""
+        score += 1.0 if value == wanted else 0.5 if not value else 0.0
+    return score
+
+
+def _excluded(members: list[DicomHeader]) -> bool:
+    """A series of only LOCALIZER / MIP / MINIP images (never taken by default)."""
+    return all(EXCLUDED_IMAGE_TYPES & set(_image_type(h)) for h in members)
+
+
+def _default_series(folder: Path, groups: dict[str, list[DicomHeader]]) -> tuple[str, list[str]]:
+    """The series to take when none is named, and the note saying so."""
+    ct = {u: m for u, m in groups.items() if _text(m[0].ds.get("Modality")) == "CT"}
+    if not ct:
+        mods = sorted({_text(m[0].ds.get("Modality")) or "(none)" for m in groups.values()})
+        example = next(iter(groups.values()))[0].path
+        raise CTLoadError(
+            folder,
+            f"no CT series: non-CT modality {', '.join(mods)} (e.g. {example})",
+            files=(str(example),),
+        )
+    usable = {u: _split_series(m)[0] for u, m in ct.items() if not _excluded(m)}
+    if not usable:
+        avail = "; ".join(_describe(u, m) for u, m in sorted(ct.items()))
+        raise CTLoadError(
+            folder,
+            f"only localizer, MIP or MinIP CT series ({avail}); none is loaded by default, "
+            "name one by its SeriesInstanceUID to load it anyway",
+        )
+
+    def rank(u: str) -> tuple[bool, float, int, str]:
+        m = usable[u]
+        return (_sop_class(m[0]) == CT_IMAGE_STORAGE, _type_score(m), len(m), u)
+
+    uid = max(usable, key=rank)
+    notes = []
+    if len(groups) > 1:
+        others = "; ".join(_describe(u, m) for u, m in sorted(groups.items()) if u != uid)
+        notes.append(
+            f"chose CT series {_describe(uid, usable[uid])} among {len(groups)} series "
+            "(ORIGINAL/PRIMARY before DERIVED/SECONDARY, then the most slices; localizer, "
+            f"MIP and MinIP series only when named); others: {others}"
+        )
+    return uid, notes
 
 
 def _choose_series(
     folder: Path, headers: list[DicomHeader], series_uid: str | None
 ) -> tuple[str, list[DicomHeader], list[str]]:
-    """Pick the series to load; returns (uid, its image headers, notes)."""
+    """Pick the series to load; returns (uid, its image headers to load, notes)."""
     groups: dict[str, list[DicomHeader]] = {}
     for h in headers:
         if "Rows" in h.ds:  # image instances only
@@ -115,28 +248,8 @@ def _choose_series(
             raise CTLoadError(folder, f"series {series_uid} not found; available: {avail}")
         uid = series_uid
     else:
-        ct = {u: m for u, m in groups.items() if _text(m[0].ds.get("Modality")) == "CT"}
-        if not ct:
-            mods = sorted({_text(m[0].ds.get("Modality")) or "(none)" for m in groups.values()})
-            example = next(iter(groups.values()))[0].path
-            raise CTLoadError(
-                folder,
-                f"no CT series: non-CT modality {', '.join(mods)} (e.g. {example})",
-                files=(str(example),),
-            )
-
-        def rank(u: str) -> tuple[bool, int, str]:
-            cls = str(ct[u][0].ds.get("SOPClassUID", CT_IMAGE_STORAGE))
-            return (cls == CT_IMAGE_STORAGE, len(ct[u]), u)
-
-        uid = max(ct, key=rank)
-        if len(groups) > 1:
-            others = "; ".join(_describe(u, m) for u, m in sorted(groups.items()) if u != uid)
-            notes.append(
-                f"chose CT series {_describe(uid, groups[uid])} among {len(groups)} series "
-                f"(the CT series with the most slices); others: {others}"
-            )
-    members = groups[uid]
+        uid, notes = _default_series(folder, groups)
+    members, dropped = _split_series(groups[uid])
     ds = members[0].ds
     modality = _text(ds.get("Modality"))
     if modality != "CT":
@@ -145,8 +258,16 @@ def _choose_series(
             f"series {uid} has non-CT modality {modality or '(none)'}",
             files=(str(members[0].path),),
         )
+    if dropped:
+        kinds = sorted({why for _, why in dropped})
+        named = ", ".join(_rel(folder, h.path) for h, _ in dropped[:5])
+        more = f" and {len(dropped) - 5} more" if len(dropped) > 5 else ""
+        notes.append(
+            f"dropped {len(dropped)} image(s) of series {uid} that are not CT slices "
+            f"({', '.join(kinds)}): {named}{more}"
+        )
     for h in members:
-        cls = str(h.ds.get("SOPClassUID", CT_IMAGE_STORAGE))
+        cls = _sop_class(h)
         frames = _number(h.path, h.ds.get("NumberOfFrames"), "NumberOfFrames", 1, int)
         if cls != CT_IMAGE_STORAGE or frames != 1:
             name = UID(cls).name
@@ -155,7 +276,28 @@ def _choose_series(
                 f"unsupported SOP class {name} ({cls}, {frames} frames); only "
                 "single-frame CT Image Storage is supported",
             )
+    for keyword in ("FrameOfReferenceUID", "PatientID"):
+        _check_same(folder, uid, members, keyword)
     return uid, members, notes
+
+
+def _check_same(folder: Path, uid: str, members: list[DicomHeader], keyword: str) -> None:
+    """Refuse a series whose slices disagree on ``keyword`` (mixed patients or frames)."""
+    by_value: dict[str, list[DicomHeader]] = {}
+    for h in members:
+        by_value.setdefault(_text(h.ds.get(keyword)).strip(), []).append(h)
+    if len(by_value) < 2:
+        return
+    groups = sorted(by_value.items(), key=lambda kv: (-len(kv[1]), kv[0]))
+    listed = "; ".join(
+        f"{value or '(none)'} in {len(hs)} slice(s), e.g. {hs[0].path.name}" for value, hs in groups
+    )
+    raise CTLoadError(
+        folder,
+        f"series {uid} mixes {len(groups)} different {keyword} values ({listed}); one CT "
+        "volume must come from one patient and one frame of reference",
+        files=tuple(str(hs[0].path) for _, hs in groups),
+    )
 
 
 def _vector(h: DicomHeader, keyword: str, n: int) -> NDArray[np.float64]:
@@ -184,9 +326,43 @@ def _shared(h: DicomHeader) -> dict[str, tuple[NDArray[np.float64], float]]:
     }
 
 
+def _majority(values: NDArray[np.float64], tol: float) -> int:
+    """Index of a row of ``values`` (N, d) equal, within about ``tol``, to most other rows."""
+    keys = np.round(values / tol) if tol > 0 else values
+    unique, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    del unique
+    return int(np.flatnonzero(inverse.ravel() == int(np.argmax(counts)))[0])
+
+
+def _check_shared(members: list[DicomHeader]) -> DicomHeader:
+    """Refuse slices that differ from the majority in what all must share (naming those that
+    differ); returns a slice carrying the majority values."""
+    shared = [_shared(h) for h in members]
+    ref = members[0]
+    for what, (_, tol) in shared[0].items():
+        values = np.array([sh[what][0] for sh in shared])
+        at = _majority(values, tol)
+        off = np.flatnonzero(np.max(np.abs(values - values[at]), axis=1) > tol)
+        if off.size:
+            bad = [members[i] for i in off]
+            named = ", ".join(h.path.name for h in bad[:5])
+            more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+            raise CTLoadError(
+                bad[0].path,
+                f"inconsistent {what}: {len(bad)} of {len(members)} slices ({named}{more}) "
+                f"differ from the {len(members) - len(bad)} others, e.g. "
+                f"{values[off[0]].tolist()} in {bad[0].path.name}, but {values[at].tolist()} "
+                f"in {members[at].path.name}",
+                files=tuple(str(h.path) for h in bad),
+            )
+        if what.startswith("orientation"):
+            ref = members[at]
+    return ref
+
+
 def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np.float64]]:
     """Validate the slices' geometry; return them sorted along the normal, and ct_T_ijk."""
-    ref = members[0]
+    ref = _check_shared(members)
     shared = _shared(ref)
     iop0, ps0 = shared["orientation (ImageOrientationPatient)"][0], shared["PixelSpacing"][0]
     row, col = iop0[:3], iop0[3:]
@@ -195,14 +371,6 @@ def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np
         raise CTLoadError(ref.path, f"ImageOrientationPatient {iop0.tolist()} is not orthonormal")
     if np.any(ps0 <= 0):
         raise CTLoadError(ref.path, f"PixelSpacing {ps0.tolist()} is not positive")
-    for h in members[1:]:
-        for what, (v, tol) in _shared(h).items():
-            if np.max(np.abs(v - shared[what][0])) > tol:
-                raise CTLoadError(
-                    h.path,
-                    f"inconsistent {what}: {v.tolist()}, but {shared[what][0].tolist()} in "
-                    f"{ref.path.name}",
-                )
     normal = np.cross(row, col)
     normal /= np.linalg.norm(normal)
     ipp = {h.path: _vector(h, "ImagePositionPatient", 3) for h in members}
@@ -218,11 +386,12 @@ def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np
             files=(str(a), str(b)),
         )
     _check_tilt(order, pos, normal)
-    _check_spacing(order, steps)
+    _check_spacing(order, along)
+    k = np.arange(len(pos), dtype=np.float64)
     t = np.eye(4)
     t[:3, 0] = row * ps0[1]
     t[:3, 1] = col * ps0[0]
-    t[:3, 2] = (pos[-1] - pos[0]) / (len(pos) - 1)
+    t[:3, 2] = np.polyfit(k, pos, 1)[0]  # least-squares step: robust to rounded positions
     t[:3, 3] = pos[0]
     return order, t
 
@@ -248,7 +417,17 @@ def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDAr
             raise CTLoadError(h.path, f"gantry tilt of {tilt:g} degrees (GantryDetectorTilt){msg}")
 
 
-def _check_spacing(order: list[DicomHeader], steps: NDArray[np.float64]) -> None:
+def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> None:
+    """Refuse gaps (missing slices) and positions off a uniform grid.
+
+    Parameters
+    ----------
+    order : list of DicomHeader
+        The slices sorted along the normal.
+    along : (K,) ndarray of float64
+        Their positions along the slice normal, mm, increasing.
+    """
+    steps = np.diff(along)
     median = float(np.median(steps))
     gaps = np.flatnonzero(steps > GAP_FACTOR * median)
     if gaps.size:
@@ -260,16 +439,27 @@ def _check_spacing(order: list[DicomHeader], steps: NDArray[np.float64]) -> None
             f"{b.name} (median spacing {median:.3f} mm, {gaps.size} gap(s) in all)",
             files=(str(a), str(b)),
         )
-    dev = float(np.max(np.abs(steps - median)))
-    if dev > max(0.01, 0.01 * median):
+    k = np.arange(len(along), dtype=np.float64)
+    step, start = np.polyfit(k, along, 1)
+    residual = along - (start + step * k)
+    worst = int(np.argmax(np.abs(residual)))
+    tol = max(GRID_TOL_MM, GRID_TOL_FRACTION * step)
+    if abs(residual[worst]) > tol:
         raise CTLoadError(
             order[0].path.parent,
             f"non-uniform slice spacing: steps range from "
-            f"{steps.min():.4f} to {steps.max():.4f} mm (median {median:.4f} mm)",
+            f"{steps.min():.4f} to {steps.max():.4f} mm (median {median:.4f} mm); "
+            f"{order[worst].path.name} lies {residual[worst]:+.3f} mm off the best uniform "
+            f"grid of {step:.4f} mm steps (tolerance {tol:.3f} mm)",
+            files=(str(order[worst].path),),
         )
 
 
 def _decoder_hint(ts: UID) -> str:
+    try:
+        get_decoder(ts)
+    except NotImplementedError:
+        return "convert the series to an uncompressed transfer syntax (pydicom cannot decode it)"
     if ts in pydicom.uid.JPEG2000TransferSyntaxes or "HTJ2K" in ts.keyword:
         return "pip install pylibjpeg pylibjpeg-openjpeg"
     if ts in pydicom.uid.JPEGTransferSyntaxes or ts in pydicom.uid.JPEGLSTransferSyntaxes:
@@ -279,32 +469,84 @@ def _decoder_hint(ts: UID) -> str:
     return "pip install python-gdcm"
 
 
+def _decoder_available(ts: UID) -> bool:
+    """Whether pydicom can decode ``ts`` here (a plugin installed)."""
+    try:
+        return bool(get_decoder(ts).is_available)
+    except NotImplementedError:  # no decoder exists for this syntax at all
+        return False
+
+
+def _check_rescale_tags(order: list[DicomHeader]) -> None:
+    """RescaleSlope/RescaleIntercept are Type 1 in CT Image Storage: refuse a series where
+    some slices or all lack them (absent or empty), naming the slices."""
+    for keyword in _RESCALE:
+        lacking = [h for h in order if _is_empty(h.ds.get(keyword))]
+        if not lacking:
+            continue
+        named = ", ".join(h.path.name for h in lacking[:5])
+        more = f" and {len(lacking) - 5} more" if len(lacking) > 5 else ""
+        if len(lacking) < len(order):
+            problem = (
+                f"{keyword} is missing or empty in {len(lacking)} of {len(order)} slices "
+                f"({named}{more}) while the others carry it: HU would differ between slices"
+            )
+        else:
+            problem = (
+                f"{keyword} is missing or empty in every slice (e.g. {named}); it is required "
+                "(Type 1) in CT Image Storage, and without it HU are unknown"
+            )
+        raise CTLoadError(lacking[0].path, problem, files=tuple(str(h.path) for h in lacking))
+
+
+def _rescale(path: Path, ds: pydicom.Dataset) -> tuple[float, float]:
+    """(slope, intercept) of one slice; refuses a zero slope (every voxel one value)."""
+    slope = _number(path, ds.get("RescaleSlope"), "RescaleSlope", math.nan)
+    intercept = _number(path, ds.get("RescaleIntercept"), "RescaleIntercept", math.nan)
+    if slope == 0:
+        raise CTLoadError(path, "RescaleSlope is 0: every voxel would have the same HU")
+    return slope, intercept
+
+
+def _decode(h: DicomHeader) -> tuple[pydicom.Dataset, NDArray]:
+    """Read and decode one slice; a pydicom warning about the pixel data length, padding or an
+    RLE segment raises :class:`ValueError` (the slice is corrupt)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = pydicom.dcmread(h.path, force=not h.has_magic)
+        transfer_syntax(ds, fill=True)
+        px = ds.pixel_array
+    for w in caught:
+        if _PIXEL_WARNING.search(str(w.message)):
+            raise ValueError(" ".join(str(w.message).split()))
+    return ds, px
+
+
 def _read_hu(folder: Path, order: list[DicomHeader]) -> NDArray:
     """Decode and rescale the sorted slices; returns (I, J, K) HU, int16 or float32."""
+    _check_rescale_tags(order)
     rows, cols = int(order[0].ds.Rows), int(order[0].ds.Columns)
     stack_i16 = np.empty((len(order), rows, cols), dtype=np.int16)
     stack_f32: NDArray[np.float32] | None = None
     corrupt: list[tuple[Path, str]] = []
     for k, h in enumerate(order):
         try:
-            ds = pydicom.dcmread(h.path, force=not h.has_magic)
-            transfer_syntax(ds, fill=True)
-            px = ds.pixel_array
+            ds, px = _decode(h)
         except Exception as exc:  # decoders raise many types
             ts = transfer_syntax(h.ds)
-            if ts is not None and ts.is_transfer_syntax and ts.is_compressed:
+            compressed = ts is not None and ts.is_transfer_syntax and ts.is_compressed
+            if compressed and not _decoder_available(ts):
                 raise CTLoadError(
                     h.path,
                     f"cannot decode pixel data in transfer syntax {ts.name} ({ts}): "
-                    f"{exc_text(exc)}; install a decoder, e.g. `{_decoder_hint(ts)}`",
+                    f"{exc_text(exc)}; no decoder is installed, e.g. `{_decoder_hint(ts)}`",
                 ) from exc
             corrupt.append((h.path, exc_text(exc)))
             continue
         if px.shape != (rows, cols):
             corrupt.append((h.path, f"pixel array shape {px.shape} != ({rows}, {cols})"))
             continue
-        slope = _number(h.path, ds.get("RescaleSlope"), "RescaleSlope", 1)
-        intercept = _number(h.path, ds.get("RescaleIntercept"), "RescaleIntercept", 0)
+        slope, intercept = _rescale(h.path, ds)
         integral = slope.is_integer() and intercept.is_integer()
         if stack_f32 is None and integral and max(abs(slope), abs(intercept)) < 2**31:
             v = px.astype(np.int64) * int(slope) + int(intercept)
@@ -317,6 +559,7 @@ def _read_hu(folder: Path, order: list[DicomHeader]) -> NDArray:
         stack_f32[k] = px.astype(np.float64) * slope + intercept
     refuse_corrupt(folder, corrupt)
     stack = stack_i16 if stack_f32 is None else stack_f32
+    check_air(folder, stack, "check RescaleSlope/RescaleIntercept")
     return stack.transpose(2, 1, 0)
 
 

@@ -4,12 +4,16 @@ Rules (used by :func:`app.pipeline._dicom.load_dicom_series`; a refusal is a
 :class:`~app.pipeline.volume.CTLoadError` listing every corrupt file):
 
 * The folder is searched recursively in sorted order; headers are read with
-  ``stop_before_pixels``. Files that are not DICOM (no ``DICM`` magic and not a preamble-less
-  DICOM data set) and DICOMDIR files are ignored and counted.
-* Files with the magic that fail to parse, lack their file meta, transfer syntax or series UID,
-  name something that is not a transfer syntax, are CT images without Rows (a data set cut
-  off before its image attributes), or whose pixel data is missing, truncated or shorter than
-  Rows x Columns x BitsAllocated demand are corrupt: every such file is listed in one refusal.
+  ``stop_before_pixels``. Files that are not DICOM (no ``DICM`` magic and not starting like a
+  preamble-less DICOM data set, see :func:`starts_like_dicom`) and DICOMDIR files are ignored
+  and counted.
+* Files with the magic, or starting like a preamble-less data set, that fail to parse, lack
+  their file meta, transfer syntax, SOP class or series UID, name something that is not a
+  transfer syntax, are CT images without Rows (a data set cut off before its image
+  attributes), or whose native (uncompressed) pixel data is missing, truncated or not exactly
+  as long as Rows x Columns x BitsAllocated demand (one byte of odd-length padding allowed;
+  excess data means wrong Rows/Columns and a sheared image) are corrupt: every such file is
+  listed in one refusal.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from pathlib import Path
 import pydicom
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import UID, ExplicitVRBigEndian, ExplicitVRLittleEndian, ImplicitVRLittleEndian
+from pydicom.valuerep import VR
 
 from app.pipeline.volume import CTLoadError
 
@@ -32,6 +37,7 @@ __all__ = [
     "exc_text",
     "refuse_corrupt",
     "scan_headers",
+    "starts_like_dicom",
     "transfer_syntax",
 ]
 
@@ -39,6 +45,9 @@ CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 _DICOMDIR = "1.2.840.10008.1.3.10"
 _PIXEL_TAGS = {(0x7FE0, 0x0010), (0x7FE0, 0x0008), (0x7FE0, 0x0009)}
 _LONG_VRS = {b"OB", b"OW", b"OF", b"OD", b"OL", b"OV", b"UN"}
+_VRS = {str(vr.value).encode("ascii") for vr in VR if len(str(vr.value)) == 2}
+#: Groups a preamble-less data set starts with: file meta (0002) or identifying (0008).
+_FIRST_GROUPS = (0x0002, 0x0008)
 
 
 @dataclass(frozen=True)
@@ -106,31 +115,65 @@ def _pixel_problem(fp, size: int, ds: Dataset, ts: UID) -> str | None:
     except (AttributeError, TypeError, ValueError):
         return None
     expected = (n + 7) // 8 if bits == 1 else n * (bits // 8)
-    if not ts.is_compressed and length < expected:
+    if ts.is_compressed:
+        return None
+    if length < expected:
         return f"pixel data too short ({length} bytes, Rows x Columns need {expected})"
+    if length > expected + 1:  # one byte pads odd-length data to an even length
+        return (
+            f"pixel data too long ({length} bytes, Rows x Columns need {expected}): "
+            "Rows/Columns do not match the pixel data (the image would be sheared)"
+        )
     return None
 
 
+def starts_like_dicom(head: bytes, size: int) -> bool:
+    """Whether a file without the ``DICM`` magic clearly starts like a DICOM data set.
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first (at least 8) bytes.
+    size : int
+        The file size in bytes.
+
+    Returns
+    -------
+    bool
+        True when it opens with a group 0002 or 0008 tag (either byte order) followed by a
+        known explicit VR, or by an implicit-VR 4-byte length that fits in the file.
+    """
+    if len(head) < 8:
+        return False
+    for end in "<>":
+        group = struct.unpack(end + "H", head[:2])[0]
+        if group not in _FIRST_GROUPS:
+            continue
+        if head[4:6] in _VRS:
+            return True
+        if struct.unpack(end + "I", head[4:8])[0] <= size - 8:
+            return True
+    return False
+
+
 def _probe(path: Path) -> DicomHeader | None:
-    """Read one header; None for files to ignore, :class:`_Corrupt` for broken DICOM."""
+    """Read one header; None for files to ignore, :class:`_Corrupt` for broken DICOM (with the
+    magic, or starting like a preamble-less data set)."""
     magic = _has_magic(path)
+    size = path.stat().st_size
     if not magic:
         with open(path, "rb") as f:  # preamble-less DICOM starts with a group 0002/0008 tag
-            if f.read(2) not in (b"\x02\x00", b"\x08\x00"):
+            if not starts_like_dicom(f.read(8), size):
                 return None
-    size = path.stat().st_size
     with open(path, "rb") as fp:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 ds = pydicom.dcmread(fp, stop_before_pixels=True, force=not magic)
         except Exception as exc:  # pydicom raises many types on malformed input
-            if magic:
-                raise _Corrupt(f"cannot be parsed ({exc_text(exc)})") from exc
-            return None
-        if not magic:
-            if "SeriesInstanceUID" not in ds or "SOPClassUID" not in ds:
-                return None
+            raise _Corrupt(f"cannot be parsed ({exc_text(exc)})") from exc
+        if not magic and "SOPClassUID" not in ds:
+            raise _Corrupt("no SOPClassUID (truncated data set?)")
         ts = transfer_syntax(ds, fill=not magic)
         meta_class = ds.file_meta.get("MediaStorageSOPClassUID") if ds.file_meta else None
         if meta_class == _DICOMDIR or path.name.upper() == "DICOMDIR":

@@ -151,7 +151,8 @@ def make_plan(ct: CTVolume, *, config: PlanConfig | None = None,
               "chosen": {"seed_ct": [float(v) for v in seg.seed_ct],
                          "threshold_hu": float(seg.threshold_hu)}}
     return Plan(ct.info, ct.shape, ct.ct_T_ijk, seg.mask, named.tree, named.landmarks, lumen,
-                display, params, timings, tuple(seg.notes) + named.notes)
+                display, params, timings,
+                tuple(ct.info.notes) + tuple(seg.notes) + tuple(named.notes))
 
 
 def centerline_csv(tree: AirwayTree) -> str:

@@ -13,7 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["CTLoadError", "CTVolume", "SeriesInfo", "load_ct"]
+__all__ = ["AIR_CHECK_HU", "CTLoadError", "CTVolume", "SeriesInfo", "check_air", "load_ct"]
+
+#: A chest CT in HU always has air (about -1000 HU) somewhere: a volume whose lowest voxel is
+#: above this is refused as not in Hounsfield units (a label map, a mask, wrong rescale).
+AIR_CHECK_HU = -500.0
 
 
 class CTLoadError(ValueError):
@@ -123,6 +127,18 @@ class CTVolume:
         )
         pts = self.ijk_to_ct(corners)
         return pts.min(axis=0), pts.max(axis=0)
+
+
+def check_air(path: object, hu: NDArray, hint: str) -> None:
+    """Refuse ``hu`` (from ``path``) when no voxel is below :data:`AIR_CHECK_HU`: it is not a
+    chest CT in Hounsfield units; ``hint`` says what it may be instead."""
+    lowest = float(hu.min())
+    if lowest > AIR_CHECK_HU:
+        raise CTLoadError(
+            path,
+            f"no voxel below {AIR_CHECK_HU:.0f} HU (lowest {lowest:g}): a chest CT in "
+            f"Hounsfield units always contains air; {hint}",
+        )
 
 
 def load_ct(path: object, *, series_uid: str | None = None) -> CTVolume:

@@ -213,3 +213,12 @@ def random_stored(shape: tuple[int, int, int], seed: int = 0, signed: bool = Fal
     if signed:
         return rng.integers(-1024, 2000, size=shape).astype(np.int16)
     return rng.integers(0, 3000, size=shape).astype(np.uint16)
+
+
+def random_series(folder: Path, geom: SeriesGeometry | None = None, seed: int = 0,
+                  **kw) -> tuple[NDArray, list[Path]]:
+    """Write a series of random stored values (see :func:`random_stored`) with
+    :func:`write_series`; returns (stored values, the files written)."""
+    geom = geom or SeriesGeometry()
+    stored = random_stored(geom.shape, seed=seed)
+    return stored, write_series(folder, stored, geom, seed=seed, **kw)

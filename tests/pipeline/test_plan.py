@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -28,9 +29,14 @@ def phantom():
     return build_phantom(PhantomConfig(seed=1, spacing_mm=SPACING))
 
 
+LOADER_NOTE = "chose CT series 1.2.3 among 2 series"
+
+
 @pytest.fixture(scope="module")
 def plan(phantom):
-    return make_plan(phantom.ct)
+    ct = phantom.ct  # with a note of the loader's, as a folder of two series gives
+    info = replace(ct.info, notes=(LOADER_NOTE,))
+    return make_plan(CTVolume(ct.hu, ct.ct_T_ijk, info))
 
 
 def test_plan_contents(phantom, plan):
@@ -43,6 +49,7 @@ def test_plan_contents(phantom, plan):
     assert set(plan.timings_s) == {"segmentation", "centerline", "surface"}
     assert all(t >= 0 for t in plan.timings_s.values())
     assert plan.parameters["chosen"]["threshold_hu"] < -800
+    assert plan.notes[0] == LOADER_NOTE  # the loader's notes reach the plan's (page, CLI)
 
 
 def test_save_and_load_round_trip(plan, tmp_path):

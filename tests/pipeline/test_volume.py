@@ -17,6 +17,7 @@ import pytest
 import SimpleITK as sitk
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pydicom.pixels import get_decoder
 
 from app.pipeline._safe_zip import extract_zip_safely
 from app.pipeline.volume import CTLoadError, load_ct
@@ -28,13 +29,9 @@ from tests.pipeline.dicom_factory import (
     random_stored,
     write_series,
 )
+from tests.pipeline.dicom_factory import random_series as _series
 
 GEOM = SeriesGeometry()
-
-
-def _series(folder: Path, geom: SeriesGeometry = GEOM, seed: int = 0, **kw) -> tuple:
-    stored = random_stored(geom.shape, seed=seed)
-    return stored, write_series(folder, stored, geom, seed=seed, **kw)
 
 
 def _zip_folder(folder: Path, zpath: Path, sub: str = "study/series1/") -> Path:
@@ -221,6 +218,12 @@ def test_undecodable_compressed_transfer_syntax_refused(tmp_path: Path) -> None:
             make_bogus_jpeg2000(ds)
 
     _, paths = _series(tmp_path, tweak=j2k)
+    if get_decoder(pydicom.uid.JPEG2000Lossless).is_available:  # a broken slice: corrupt
+        with pytest.raises(CTLoadError, match="1 corrupt or truncated") as err:
+            load_ct(tmp_path)
+        assert err.value.files == (str(paths[0]),)
+        assert "pip install" not in str(err.value)
+        return
     pattern = (
         r"cannot decode pixel data in transfer syntax JPEG 2000 Image Compression \(Lossless "
         r"Only\) \(1\.2\.840\.10008\.1\.2\.4\.90\).*pip install pylibjpeg pylibjpeg-openjpeg"
@@ -293,7 +296,7 @@ def test_malformed_numeric_attribute_is_ctloaderror(tmp_path: Path, keyword, val
 
 
 def test_huge_integral_rescale_gives_float32_not_overflow(tmp_path: Path) -> None:
-    stored = random_stored(GEOM.shape, seed=5)
+    stored = random_stored(GEOM.shape, seed=5, signed=True)  # negative: air for the air check
     write_series(tmp_path, stored, GEOM, rescale=(1e30, 0.0))  # was: OverflowError
     vol = load_ct(tmp_path)
     assert vol.hu.dtype == np.float32
@@ -561,6 +564,70 @@ def test_missing_path_unknown_extension_and_unreadable_file(tmp_path: Path) -> N
     (tmp_path / "bad.nrrd").write_text("garbage")
     with pytest.raises(CTLoadError, match="cannot read nrrd image"):
         load_ct(tmp_path / "bad.nrrd")
+
+
+def _raw_nrrd(path: Path, space_line: str) -> None:
+    """A tiny int16 NRRD written by hand, with ``space_line`` (or none when empty)."""
+    hu = np.full((4, 3, 2), -1000, dtype="<i2")
+    header = ["NRRD0004", "type: short", "dimension: 3", "sizes: 4 3 2", "endian: little",
+              "encoding: raw"]
+    if space_line:
+        header.append(space_line)
+        header.append("space directions: (1,0,0) (0,1,0) (0,0,2)")
+        header.append("space origin: (0,0,0)")
+    else:
+        header.append("spacings: 1 1 2")
+    path.write_bytes(("\n".join(header) + "\n\n").encode() + hu.tobytes(order="F"))
+
+
+def test_nrrd_in_patient_space_loads(tmp_path: Path) -> None:
+    _raw_nrrd(tmp_path / "ct.nrrd", "space: left-posterior-superior")
+    vol = load_ct(tmp_path / "ct.nrrd")
+    assert vol.shape == (4, 3, 2)
+    np.testing.assert_allclose(np.diag(vol.ct_T_ijk)[:3], [1, 1, 2])
+
+
+@pytest.mark.parametrize(
+    ("space_line", "problem"),
+    [("", "no 'space' field"), ("space: scanner-xyz", "'scanner-xyz', not an anatomical")],
+)
+def test_nrrd_without_patient_orientation_refused(tmp_path: Path, space_line, problem) -> None:
+    _raw_nrrd(tmp_path / "ct.nrrd", space_line)
+    with pytest.raises(CTLoadError, match=problem) as err:
+        load_ct(tmp_path / "ct.nrrd")
+    assert "left and right cannot be told apart" in str(err.value)
+
+
+def test_analyze_style_nifti_refused(tmp_path: Path) -> None:
+    image = sitk.GetImageFromArray(np.full((3, 4, 5), -1000, dtype=np.int16))
+    sitk.WriteImage(image, str(tmp_path / "ct.nii"))
+    assert load_ct(tmp_path / "ct.nii").shape == (5, 4, 3)  # ITK writes a qform: known
+    raw = bytearray((tmp_path / "ct.nii").read_bytes())
+    raw[252:256] = struct.pack("<hh", 0, 0)  # NIfTI-1 qform_code, sform_code: unknown
+    (tmp_path / "ct.nii").write_bytes(bytes(raw))
+    with pytest.raises(CTLoadError, match="qform_code and sform_code are both 0"):
+        load_ct(tmp_path / "ct.nii")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_voxels_refused_with_count_and_place(tmp_path: Path, bad: float) -> None:
+    hu = np.full((6, 5, 4), -1000.0, dtype=np.float32)  # [i, j, k]
+    hu[2, 3, 1] = bad
+    hu[4, 4, 3] = bad
+    sitk.WriteImage(sitk.GetImageFromArray(hu.transpose(2, 1, 0)), str(tmp_path / "ct.mha"))
+    with pytest.raises(CTLoadError, match=r"2 non-finite voxel\(s\).*\[i, j, k\] = \[2, 3, 1\]"):
+        load_ct(tmp_path / "ct.mha")
+
+
+def test_zip_refusal_names_the_member_not_the_temporary_folder(tmp_path: Path) -> None:
+    _, paths = _series(tmp_path / "s")
+    paths[3].unlink()  # a gap: refused naming its neighbours
+    zpath = _zip_folder(tmp_path / "s", tmp_path / "ct.zip")
+    with pytest.raises(CTLoadError, match="missing slice") as err:
+        load_ct(zpath)
+    text = str(err.value) + " ".join(err.value.files)
+    assert f"{zpath}!study/series1/{paths[2].name}" in text
+    assert "spreg-ct-zip-" not in text
 
 
 # --- the real CT ----------------------------------------------------------------------------
