@@ -818,9 +818,18 @@ class Workflow:
         return out
 
     def push_igtl(self, client: Client, host: str, port: int, *, device_name: str = "EMToCT",
-                  timeout_s: float = 3.0) -> None:
-        """Send ``ct_T_em`` as one OpenIGTLink TRANSFORM to ``host:port`` (background)."""
+                  em_input: str | None = None, timeout_s: float = 3.0) -> None:
+        """Send the accepted registration as one OpenIGTLink TRANSFORM to ``host:port``
+        (background).
+
+        ``em_input`` None sends ``ct_T_em`` as is (LPS mm, for a receiver that works in the
+        CT's DICOM frame); ``"igtl"`` or ``"file"`` sends 3D Slicer's RAS "to parent" matrix
+        for EM data streamed to Slicer over OpenIGTLink or loaded from LPS files
+        (:func:`app.pipeline.export.slicer_to_parent_ras`), since Slicer takes the numbers it
+        receives as RAS. TRANSFORM has no acknowledgement: "sent" means the bytes left.
+        """
         from app.devices.igtl import push_transform
+        from app.pipeline.export import slicer_to_parent_ras
 
         self.control.check(client)
         self._require_accepted("push")
@@ -828,12 +837,19 @@ class Workflow:
             raise WorkflowError(f"port {port} is not a TCP port", "use 1..65535 (Slicer: 18944)")
         if not host.strip():
             raise WorkflowError("no host given", "type the receiver's address")
+        if em_input not in (None, "igtl", "file"):
+            raise WorkflowError(f"unknown receiver frame {em_input!r}",
+                                "choose LPS as is, or Slicer with EM over OpenIGTLink or files")
         matrix = self.ct_T_em
+        frame = "ct_T_em, LPS"
+        if em_input is not None:
+            matrix = slicer_to_parent_ras(matrix, em_input=em_input)  # type: ignore[arg-type]
+            frame = f"Slicer RAS matrix, EM from {'OpenIGTLink' if em_input == 'igtl' else 'files'}"
 
         def work(progress) -> str:
             progress(0.3, f"connecting to {host}:{port}")
             push_transform(matrix, host, port, device_name, timeout_s=timeout_s)
-            what = f"sent TRANSFORM {device_name!r} to {host}:{port}"
+            what = f"sent TRANSFORM {device_name!r} ({frame}) to {host}:{port}"
             self._record_export(what)
             return what
 

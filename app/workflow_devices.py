@@ -28,6 +28,9 @@ from app.workflow_backend import DeviceSet
 __all__ = ["DeviceBackend", "ManualRecording", "ManualStatus", "add_device_options",
            "backend_from_args"]
 
+#: a running recording says so after this long without a valid EM sample
+EM_SILENCE_NOTE_S = 2.0
+
 NO_ROBOT = ("no robot is connected: the scope is driven by hand and this drive only records "
             "the EM tracker and the video")
 
@@ -56,6 +59,7 @@ class ManualRecording:
         self._samples: list[TrackerSample] = []
         self._last_frame = None
         self._t0 = 0.0
+        self._last_valid = 0.0  # monotonic time of the last valid EM sample (or the start)
         self._done = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -65,6 +69,7 @@ class ManualRecording:
             if self._state != "idle":
                 raise RuntimeError(f"cannot start while {self._state}")
             self._state, self._t0 = "running", time.monotonic()
+            self._last_valid = self._t0
         self._event("start", "manual recording started (no robot)")
         self._thread = threading.Thread(target=self._loop, name="spreg-manual", daemon=True)
         self._thread.start()
@@ -91,6 +96,8 @@ class ManualRecording:
             recording = self._state == "running"
             if recording:
                 self._samples.extend(samples)
+            if any(s.valid for s in samples):
+                self._last_valid = time.monotonic()
             if frame is not None:
                 self._last_frame = frame
         if recording and self.recorder is not None:
@@ -157,12 +164,21 @@ class ManualRecording:
             return list(self._samples)
 
     def status(self) -> ManualStatus:
+        """The page's status fields. While running, ``reason`` says when no valid EM sample
+        has come for :data:`EM_SILENCE_NOTE_S` (sensor out of the field, or the tracker's
+        server has stopped sending)."""
+        now = time.monotonic()
         with self._lock:
+            reason = self._reason
+            silent = now - self._last_valid
+            if reason is None and self._state == "running" and silent >= EM_SILENCE_NOTE_S:
+                reason = (f"no valid EM sample for {silent:.0f} s: is the sensor in the field "
+                          "and the tracker's server sending?")
             return ManualStatus(
                 state=self._state, mode="manual recording", target_name="-",
                 landmarks_reached=(), landmarks_skipped=(), progress=0.0,
-                elapsed_s=time.monotonic() - self._t0 if self._t0 else 0.0,
-                n_em_samples=len(self._samples), reason=self._reason,
+                elapsed_s=now - self._t0 if self._t0 else 0.0,
+                n_em_samples=len(self._samples), reason=reason,
                 last_frame=self._last_frame, last_prediction=None, target_id=None)
 
 

@@ -18,13 +18,21 @@ from numpy.typing import NDArray
 from app.pipeline import export
 from app.pipeline.volume import SeriesInfo
 
-__all__ = ["FORMATS", "ExportFile", "export_file"]
+__all__ = ["FORMATS", "PUSH_FRAMES", "ExportFile", "export_file"]
 
 #: Download formats: name -> (file suffix, media type, what it holds).
 FORMATS: dict[str, tuple[str, str, str]] = {
     "json": (".json", "application/json", "ct_T_em with frames and metadata (LPS mm)"),
     "tfm": (".tfm", "text/plain", "ITK transform holding em_T_ct (CT fixed, EM moving)"),
     "dicom-reg": (".dcm", "application/dicom", "DICOM Spatial Registration (CT FoR)"),
+}
+
+#: OpenIGTLink push: what the receiver expects (page label) -> ``em_input`` of
+#: :meth:`app.workflow.Workflow.push_igtl` (None: ``ct_T_em`` as is, LPS).
+PUSH_FRAMES: dict[str, str | None] = {
+    "ct_T_em as is (LPS)": None,
+    "3D Slicer, EM tool over OpenIGTLink": "igtl",
+    "3D Slicer, EM data from files": "file",
 }
 
 

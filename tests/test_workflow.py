@@ -563,18 +563,26 @@ def test_push_over_openigtlink_fails_then_succeeds(tmp_path, phantom_dir, fast_p
     with pytest.raises(WorkflowError, match="not a TCP port"):
         wf.push_igtl(OP, "127.0.0.1", 70000)
 
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    server = pyigtl.OpenIGTLinkServer(port=0, local_server=True)
-    for s, h in handlers.items():
-        signal.signal(s, h)
-    try:
-        wf.push_igtl(OP, "127.0.0.1", server.server_address[1], timeout_s=2.0)
-        v = _wait(wf, Step.EXPORT, StepStatus.DONE, StepStatus.FAILED)
-        assert v.status is StepStatus.DONE and "sent TRANSFORM 'EMToCT'" in v.message
-        got = server.wait_for_message("EMToCT", timeout=3.0)
-        np.testing.assert_allclose(got.matrix, wf.ct_T_em, atol=1e-3)
-    finally:
-        server.stop()
+    flip = np.diag([-1.0, -1, 1, 1])  # LPS <-> RAS
+    for em_input, frame, expected in ((None, "LPS", wf.ct_T_em),
+                                      ("igtl", "Slicer RAS", flip @ wf.ct_T_em),
+                                      ("file", "Slicer RAS", flip @ wf.ct_T_em @ flip)):
+        handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        server = pyigtl.OpenIGTLinkServer(port=0, local_server=True)  # one client each
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        try:
+            wf.push_igtl(OP, "127.0.0.1", server.server_address[1], em_input=em_input,
+                         timeout_s=2.0)
+            v = _wait(wf, Step.EXPORT, StepStatus.DONE, StepStatus.FAILED)
+            assert v.status is StepStatus.DONE and "sent TRANSFORM 'EMToCT'" in v.message
+            assert frame in v.message
+            got = server.wait_for_message("EMToCT", timeout=3.0)
+            np.testing.assert_allclose(got.matrix, expected, atol=1e-3)
+        finally:
+            server.stop()
+    with pytest.raises(WorkflowError, match="unknown receiver frame"):
+        wf.push_igtl(OP, "127.0.0.1", 18944, em_input="ras")
 
 
 def test_snapshot_gives_a_reconnecting_client_the_whole_state(tmp_path, phantom_dir, fast_plan):
@@ -761,6 +769,29 @@ def test_a_lost_device_ends_a_manual_recording_instead_of_hanging_it():
     st = rec.status()
     assert st.state == "aborted" and "connection lost" in st.reason
     rec.close()
+
+
+def test_a_manual_recording_says_when_no_valid_em_sample_comes(monkeypatch):
+    import time
+
+    import app.workflow_devices as wd
+    from app.devices.base import TrackerSample, TrackerStatus
+
+    class DroppedOutTracker:  # connected, but the sensor is out of the field
+        def read(self):
+            return [TrackerSample(time.monotonic(), None, False, TrackerStatus.MISSING)]
+
+    monkeypatch.setattr(wd, "EM_SILENCE_NOTE_S", 0.2)
+    rec = wd.ManualRecording(None, DroppedOutTracker(), poll_s=0.01)
+    rec.start()
+    try:
+        assert rec.status().reason is None  # not at once
+        time.sleep(0.3)
+        st = rec.status()
+        assert st.state == "running" and "no valid EM sample" in st.reason
+    finally:
+        rec.stop()
+        rec.close()
 
 
 def test_a_drive_that_fails_winding_up_fails_its_step_and_keeps_its_samples(

@@ -27,7 +27,13 @@ __all__ = [
     "Tracker",
     "TrackerSample",
     "TrackerStatus",
+    "is_rigid_pose",
 ]
+
+#: how far a tracker's rotation block may be from a rotation (largest entry of R^T R - I, and
+#: |det R - 1|) and its last row from (0, 0, 0, 1): float32 on the wire and a source's own
+#: rounding stay orders of magnitude inside it; a scaled, sheared or zero matrix does not
+RIGID_TOLERANCE = 1e-2
 
 
 class DeviceError(RuntimeError):
@@ -42,6 +48,19 @@ class TrackerStatus:
     OUT_OF_VIEW = "out_of_view"  # outside the field generator's volume
     INVALID = "invalid"  # the source flagged the transform invalid
     DISTORTED = "distorted"  # the source reports a poor quality (e.g. field distortion)
+
+
+def is_rigid_pose(matrix: NDArray, tolerance: float = RIGID_TOLERANCE) -> bool:
+    """Whether ``matrix`` is a finite 4x4 rigid transform (a proper rotation and a
+    translation), within ``tolerance``. Trackers mark any other pose invalid: a registration
+    or a recording cannot use it."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        return False
+    r = m[:3, :3]
+    return bool(np.max(np.abs(r.T @ r - np.eye(3))) <= tolerance
+                and abs(np.linalg.det(r) - 1.0) <= tolerance
+                and np.max(np.abs(m[3] - (0.0, 0.0, 0.0, 1.0))) <= tolerance)
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,6 +16,12 @@ Status encoding (as sent by PLUS, header version 2 with metadata):
   overload); ``true`` / ``false`` are also accepted;
 * a message without metadata (header version 1) is taken as valid, as PLUS itself does.
 
+PLUS answers a client in the highest header version that client has sent it, starting at 1,
+and header version 1 has no metadata: a client that never sends gets no status, and a
+dropped-out sensor then comes as a valid pose (``SendValidTransformsOnly`` false) or as
+silence. :class:`IgtlTracker` therefore sends one header-version-2 ``GET_STATUS`` message when
+it connects, and warns once if the first messages still come without metadata.
+
 3D Slicer (SlicerOpenIGTLink's connector) relays a transform node with the same key: it sends
 ``TransformStatus`` set to the node's ``TransformStatus`` attribute, which holds the status
 that came in with it (from PLUS), or ``OK`` when the node has none; it also adds its own
@@ -23,6 +29,17 @@ that came in with it (from PLUS), or ``OK`` when the node has none; it also adds
 
 A TRANSFORM message has no status-code field of its own (status codes live in separate
 OpenIGTLink STATUS messages, which are ignored here). A matrix with NaN or inf is invalid.
+
+A matrix that is not rigid (:func:`~app.devices.base.is_rigid_pose`: scaled, sheared, all
+zeros) is invalid too. Silence is a dropout: when no message for the device has come for
+``silence_s``, :meth:`IgtlTracker.read` returns a ``MISSING`` sample (one per ``silence_s``), so
+the consumers' dropout handling sees it; TCP keep-alive probes notice a dead peer whose
+connection was never closed.
+
+Clock: ``t_s`` is on this process's ``time.monotonic()`` clock, like every device's. A message's
+own timestamp (the sender's wall clock) is mapped onto it by an offset, the smallest
+reception-minus-source difference seen (:class:`SourceClock`), so the spacing of the source's
+timestamps is kept and network jitter is not added.
 
 Frames and units: the matrix is ``em_T_tip`` (sensor in the field generator's / reference
 frame) in mm, as streamed; it is widened from the wire's float32 to float64.
@@ -42,9 +59,10 @@ import pyigtl
 from numpy.typing import ArrayLike, NDArray
 from pyigtl.messages import CRC64, MessageBase
 
-from app.devices.base import DeviceError, TrackerSample, TrackerStatus
+from app.devices.base import DeviceError, TrackerSample, TrackerStatus, is_rigid_pose
 
-__all__ = ["IgtlTracker", "IgtlTransformSender", "push_transform", "status_from_metadata"]
+__all__ = ["IgtlTracker", "IgtlTransformSender", "SourceClock", "push_transform",
+           "status_from_metadata"]
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +70,8 @@ _HEADER_SIZE = MessageBase.IGTL_HEADER_SIZE  # 58 bytes
 _MAX_BODY_BYTES = 256 * 1024 * 1024  # anything larger means the stream is out of sync
 _POLL_S = 0.1  # socket timeout: how quickly the threads notice a stop request
 _DEVICE_NAME_BYTES = 20  # the header's device-name field
+_HEADER = struct.Struct("> H 12s 20s II Q Q")  # version, type, name, s, frac, body size, CRC
+_NO_STATUS_WARN_AFTER = 20  # messages without metadata before the warning that none has status
 
 # PLUS ToolStatus strings -> TrackerStatus (anything not listed -> INVALID).
 _PLUS_STATUS = {
@@ -101,6 +121,61 @@ def status_from_metadata(metadata: dict[str, str]) -> str:
     return status
 
 
+class SourceClock:
+    """Maps a sender's timestamps onto ``time.monotonic()``.
+
+    The offset is the smallest reception-minus-source difference seen (the fastest message's
+    delay): a mapped time is never later than its reception, and the source's spacing is kept.
+    When a difference exceeds the offset by more than ``resync_s`` (the sender's clock was set
+    back, or the network held a message that long) the offset is taken anew from it.
+    """
+
+    def __init__(self, resync_s: float = 1.0) -> None:
+        self.resync_s = float(resync_s)
+        self.offset_s: float | None = None
+
+    def __call__(self, t_source_s: float, t_received_s: float) -> float:
+        """The monotonic time of a message stamped ``t_source_s`` (0: none) that arrived at
+        ``t_received_s``."""
+        if not (t_source_s > 0.0 and np.isfinite(t_source_s)):
+            return t_received_s
+        d = t_received_s - t_source_s
+        if self.offset_s is None or d < self.offset_s or d > self.offset_s + self.resync_s:
+            self.offset_s = d
+        return t_source_s + self.offset_s
+
+
+def _parse_header(header: bytes) -> dict:
+    """The header fields as ``pyigtl`` names them. Unlike ``pyigtl``'s own parser, a name or
+    type that is not valid UTF-8 (another device's name cut inside a character) does not
+    raise: it is decoded with replacement characters, and so never matches ours."""
+    version, kind, name, seconds, frac, body_size, _crc = _HEADER.unpack(header)
+    return {
+        "header_version": version,
+        "message_type": kind.decode("utf8", errors="replace").rstrip(" \t\r\n\0"),
+        "device_name": name.decode("utf8", errors="replace").rstrip(" \t\r\n\0"),
+        "timestamp": float(seconds) + float(frac) / 2.0 ** 32,
+        "body_size": body_size,
+    }
+
+
+def _status_request() -> bytes:
+    """A header-version-2 ``GET_STATUS`` message (empty content, no metadata): sent once on
+    connecting, so that PLUS answers with header version 2 and its status metadata."""
+    body = struct.pack("> H H I I", 12, 0, 0, 0)  # the extended header alone
+    header = _HEADER.pack(2, b"GET_STATUS", b"", 0, 0, len(body), CRC64(body))
+    return header + body
+
+
+def _keep_alive(sock: socket.socket) -> None:
+    """TCP keep-alive probes: a peer that vanished without closing (cable pulled, host
+    down) is noticed within about 10 s instead of never (where the platform allows)."""
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in (("TCP_KEEPIDLE", 4), ("TCP_KEEPINTVL", 2), ("TCP_KEEPCNT", 3)):
+        if hasattr(socket, name):
+            sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
+
+
 def _recv_exact(sock: socket.socket, n: int, stop: threading.Event) -> bytes | None:
     """Read exactly ``n`` bytes; None if ``stop`` was set; raises _ConnectionLost on EOF/error."""
     buf = bytearray(n)
@@ -134,22 +209,29 @@ class IgtlTracker:
         name together with its ``IGTL_DEVICE_NAME`` metadata.
     connect_timeout_s : float
         How long :meth:`start` waits for the TCP connection.
+    silence_s : float
+        After this long without a message for ``device_name``, :meth:`read` returns a
+        ``MISSING`` sample (and another each ``silence_s`` the silence lasts).
+    request_status : bool
+        Send the header-version-2 ``GET_STATUS`` message on connecting (see the module
+        docstring); off only for a server that cannot take it.
 
     Notes
     -----
-    ``t_s`` is the message's own timestamp (seconds; PLUS and Slicer send UTC seconds since
-    1970 from the source's clock) when the message carries one, else ``time.monotonic()`` at
-    reception. A stream mixes the two only if its sender sends zero timestamps for some
-    messages, which no known sender does.
+    ``t_s`` is on ``time.monotonic()``: the message's own timestamp (PLUS and Slicer send UTC
+    seconds since 1970 from the source's clock) through a :class:`SourceClock`, or the
+    reception time when the message has none.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 18944,
-                 device_name: str = "ToolToReference", *, connect_timeout_s: float = 5.0
-                 ) -> None:
+                 device_name: str = "ToolToReference", *, connect_timeout_s: float = 5.0,
+                 silence_s: float = 1.0, request_status: bool = True) -> None:
         if not device_name:
             raise ValueError("device_name must not be empty")
         if not connect_timeout_s > 0:
             raise ValueError(f"connect_timeout_s must be > 0, got {connect_timeout_s}")
+        if not silence_s > 0:
+            raise ValueError(f"silence_s must be > 0, got {silence_s}")
         self.host = host
         self.port = int(port)
         self.device_name = device_name
@@ -164,6 +246,12 @@ class IgtlTracker:
         self._sock: socket.socket | None = None
         self._closed = False
         self._n_received = 0
+        self.silence_s = float(silence_s)
+        self.request_status = bool(request_status)
+        self._clock = SourceClock()
+        self._last_rx = 0.0  # monotonic time of the last message for us (or of connecting)
+        self._n_without_status = 0
+        self._has_status: bool | None = None
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -190,9 +278,18 @@ class IgtlTracker:
         except OSError as exc:
             raise DeviceError(f"cannot connect to OpenIGTLink server {where}: {exc}") from exc
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        _keep_alive(sock)
+        if self.request_status:
+            try:
+                sock.sendall(_status_request())
+            except OSError as exc:
+                sock.close()
+                raise DeviceError(f"OpenIGTLink server {where} dropped the connection: "
+                                  f"{exc}") from exc
         sock.settimeout(_POLL_S)
         with self._lock:
             self._error = None
+            self._last_rx = time.monotonic()
         self._stop.clear()
         self._sock = sock
         self._thread = threading.Thread(target=self._receive_loop, args=(sock,),
@@ -207,7 +304,8 @@ class IgtlTracker:
         -------
         list of TrackerSample
             Possibly empty. Samples buffered before a connection loss are returned first;
-            the call after that raises.
+            the call after that raises. A ``MISSING`` sample stands for each ``silence_s``
+            without a message for ``device_name``.
 
         Raises
         ------
@@ -215,10 +313,18 @@ class IgtlTracker:
             When the connection was lost (and nothing is left in the buffer), or the
             tracker is not started.
         """
+        now = time.monotonic()
         with self._lock:
             samples = list(self._samples)
             self._samples.clear()
             error = self._error
+            if (not samples and error is None and self._thread is not None
+                    and now - self._last_rx >= self.silence_s):
+                self._last_rx = now  # the next one after another silence_s
+                samples = [TrackerSample(t_s=now, em_T_tip=None, valid=False,
+                                         status=TrackerStatus.MISSING)]
+                logger.warning("OpenIGTLink %r: no message for %.1f s, taken as a dropout",
+                               self.device_name, self.silence_s)
         if samples:
             return samples
         if error is not None:
@@ -248,6 +354,12 @@ class IgtlTracker:
         """TRANSFORM messages for ``device_name`` received since construction."""
         return self._n_received
 
+    @property
+    def reports_status(self) -> bool | None:
+        """Whether the server sends status metadata with its transforms (None until enough
+        messages came to tell): without it a dropout cannot be told from a valid pose."""
+        return self._has_status
+
     def __enter__(self) -> IgtlTracker:
         self.start()
         return self
@@ -275,7 +387,7 @@ class IgtlTracker:
                 if header is None:
                     break
                 t_rx = time.monotonic()
-                fields = MessageBase.parse_header(header)
+                fields = _parse_header(header)
                 crc = struct.unpack(">Q", header[50:58])[0]
                 body_size = int(fields["body_size"])
                 if body_size > _MAX_BODY_BYTES:
@@ -292,6 +404,7 @@ class IgtlTracker:
                 with self._lock:
                     self._samples.append(sample)
                     self._n_received += 1
+                    self._last_rx = t_rx
         except _ConnectionLost as exc:
             msg = f"OpenIGTLink connection to {where} lost: {exc}"
             logger.error(msg)
@@ -311,8 +424,7 @@ class IgtlTracker:
         name = fields["device_name"]
         if name not in (self.device_name, self._header_name):
             return None
-        timestamp = float(fields["timestamp"])
-        t_s = timestamp if timestamp > 0.0 else t_rx
+        t_s = self._clock(float(fields["timestamp"]), t_rx)
         if CRC64(body) != crc:
             logger.warning("TRANSFORM %r: CRC mismatch, sample marked invalid", name)
             return TrackerSample(t_s=t_s, em_T_tip=None, valid=False,
@@ -329,13 +441,32 @@ class IgtlTracker:
             # truncated header name: PLUS puts the full name in IGTL_DEVICE_NAME
             if metadata.get("IGTL_DEVICE_NAME", name) != self.device_name:
                 return None
+        self._note_status(bool(metadata))
         status = status_from_metadata(metadata)
         matrix = np.asarray(msg.matrix, dtype=np.float64)
-        if status == TrackerStatus.OK and not np.all(np.isfinite(matrix)):
+        if status == TrackerStatus.OK and not is_rigid_pose(matrix):
+            if np.all(np.isfinite(matrix)):
+                logger.warning("TRANSFORM %r: not a rigid pose, sample marked invalid", name)
             status = TrackerStatus.INVALID
         if status != TrackerStatus.OK:
             return TrackerSample(t_s=t_s, em_T_tip=None, valid=False, status=status)
         return TrackerSample(t_s=t_s, em_T_tip=matrix, valid=True, status=TrackerStatus.OK)
+
+
+    def _note_status(self, has_metadata: bool) -> None:
+        if self._has_status is not None:
+            return
+        if has_metadata:
+            self._has_status = True
+            return
+        self._n_without_status += 1
+        if self._n_without_status >= _NO_STATUS_WARN_AFTER:
+            self._has_status = False
+            logger.warning(
+                "OpenIGTLink %r: %d transforms without status metadata (header version 1): a "
+                "sensor dropout cannot be told from a valid pose. Have the server send header "
+                "version 2 (PLUS: it does after this client's GET_STATUS)", self.device_name,
+                self._n_without_status)
 
 
 class IgtlTransformSender:
@@ -359,7 +490,7 @@ class IgtlTransformSender:
     The matrix goes on the wire as float32, in the caller's units (mm).
     """
 
-    def __init__(self, host: str, port: int, device_name: str = "CTToEM", *,
+    def __init__(self, host: str, port: int, device_name: str = "EMToCT", *,
                  as_server: bool = False, connect_timeout_s: float = 5.0) -> None:
         if not device_name or len(device_name.encode("utf8")) > _DEVICE_NAME_BYTES:
             raise ValueError(f"device_name must have 1..20 bytes, got {device_name!r}")

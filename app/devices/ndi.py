@@ -2,7 +2,10 @@
 
 ``sksurgerynditracker`` polls the tracker: each :meth:`NdiAuroraTracker.read` asks for one frame
 and returns one sample for the chosen tool. Missing sensors come back from the library as
-matrices of NaN; they become ``valid=False`` samples with status ``MISSING``.
+matrices of NaN; they become ``valid=False`` samples with status ``MISSING``, and a matrix that
+is not rigid (:func:`~app.devices.base.is_rigid_pose`) one with status ``INVALID``. Polled faster
+than the Aurora measures (about 40 Hz), the library hands back the same frame again; a frame
+number already returned gives no sample.
 
 Frames and units: ``em_T_tip`` is the sensor in the Aurora field generator's frame, in mm.
 ``t_s`` is ``time.monotonic()`` when the frame arrived (the library's own timestamps are
@@ -18,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from app.devices.base import DeviceError, TrackerSample, TrackerStatus
+from app.devices.base import DeviceError, TrackerSample, TrackerStatus, is_rigid_pose
 
 __all__ = ["NdiAuroraTracker"]
 
@@ -67,6 +70,7 @@ class NdiAuroraTracker:
         self._tracker: Any = None
         self._tracking = False
         self.last_rms_error = float("nan")
+        self._last_frame_number: Any = None
 
     def start(self) -> None:
         """Connect (first time) and start tracking.
@@ -86,7 +90,8 @@ class NdiAuroraTracker:
             raise DeviceError(f"cannot start the NDI Aurora tracker: {exc}") from exc
 
     def read(self) -> list[TrackerSample]:
-        """One sample of the chosen tool (the tracker is polled).
+        """The chosen tool's sample of a new Aurora frame: one, or none when the tracker has
+        not measured since the last call (the tracker is polled).
 
         Raises
         ------
@@ -96,13 +101,17 @@ class NdiAuroraTracker:
         if not self._tracking:
             raise DeviceError("NdiAuroraTracker is not started")
         try:
-            _handles, _stamps, _frames, tracking, quality = self._tracker.get_frame()
+            _handles, _stamps, frames, tracking, quality = self._tracker.get_frame()
         except Exception as exc:
             raise DeviceError(f"NDI Aurora read failed: {exc}") from exc
         t_s = time.monotonic()
         if self.tool_index >= len(tracking):
             raise DeviceError(f"NDI Aurora reports {len(tracking)} tools, "
                               f"tool_index={self.tool_index}")
+        number = frames[self.tool_index] if len(frames) > self.tool_index else None
+        if number is not None and number == self._last_frame_number:
+            return []  # the same measurement again
+        self._last_frame_number = number
         self.last_rms_error = float(quality[self.tool_index]) if len(quality) > \
             self.tool_index else float("nan")
         return [self._to_sample(tracking[self.tool_index], t_s)]
@@ -132,4 +141,8 @@ class NdiAuroraTracker:
         if m.shape != (4, 4) or not np.all(np.isfinite(m)):
             return TrackerSample(t_s=t_s, em_T_tip=None, valid=False,
                                  status=TrackerStatus.MISSING)
+        if not is_rigid_pose(m):
+            logger.warning("NDI Aurora: a pose that is not rigid, sample marked invalid")
+            return TrackerSample(t_s=t_s, em_T_tip=None, valid=False,
+                                 status=TrackerStatus.INVALID)
         return TrackerSample(t_s=t_s, em_T_tip=m, valid=True, status=TrackerStatus.OK)

@@ -106,6 +106,8 @@ class ReplayClock:
             due = None if self.speed is None or self._wall0 is None else (
                 (t_s - self._now()) / self.speed)
         if due is None:
+            if self.speed is not None and timeout_s > 0:
+                self._sleep(timeout_s)  # paused: wait as asked, do not make the caller spin
             return False
         if due > timeout_s:
             if timeout_s > 0:

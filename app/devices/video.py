@@ -97,6 +97,8 @@ class VideoCamera:
         """
         if self._thread is None:
             raise DeviceError("VideoCamera is not started")
+        if self._error is not None and self._eof:  # a failure is raised on every read
+            raise DeviceError(self._error)
         if self._eof:
             return None
         try:
@@ -178,6 +180,14 @@ class VideoCamera:
         return False
 
     def _grab_loop(self, cap: cv2.VideoCapture, q: queue.Queue[object]) -> None:
+        try:
+            self._grab(cap, q)
+        except Exception as exc:  # a driver or conversion failure must not end the thread silently
+            self._error = f"video source {self.source!r} failed: {exc!r}"
+            logger.exception(self._error)
+            self._put(q, _EOF)
+
+    def _grab(self, cap: cv2.VideoCapture, q: queue.Queue[object]) -> None:
         period = None if (self.fps is None or not self._is_file) else 1.0 / self.fps
         t_next = time.monotonic()
         if self._pending is not None:
@@ -202,8 +212,11 @@ class VideoCamera:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_GRAY2RGB)
             elif bgr.shape[2] == 4:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGRA2RGB)
-            else:
+            elif bgr.shape[2] == 3:
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            else:
+                raise DeviceError(f"frames of {bgr.shape[2]} channels are not colour images "
+                                  "(raw YUYV? let OpenCV convert them to BGR)")
             frame = CameraFrame(t_s=t_s, image=np.ascontiguousarray(rgb, dtype=np.uint8),
                                 index=self._index)
             self._index += 1

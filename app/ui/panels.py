@@ -30,7 +30,7 @@ from app.workflow import (
     WorkflowSnapshot,
 )
 from app.workflow_backend import TRAIN_KIND
-from app.workflow_export import FORMATS
+from app.workflow_export import FORMATS, PUSH_FRAMES
 
 __all__ = ["ProcedurePanel", "drive_markdown", "step_markdown"]
 
@@ -245,8 +245,11 @@ class ProcedurePanel:
             gui.add_markdown("\n".join(f"- `{s}`: {w}" for s, _, w in FORMATS.values()))
             self.igtl_host = gui.add_text("OpenIGTLink host", initial_value="127.0.0.1")
             self.igtl_port = gui.add_number("Port", initial_value=18944, min=1, max=65535, step=1)
+            self.igtl_frame = gui.add_dropdown("Receiver frame", tuple(PUSH_FRAMES),
+                                               initial_value=next(iter(PUSH_FRAMES)))
             self._button(gui, "Push over OpenIGTLink", lambda c: self.workflow.push_igtl(
-                c, self.igtl_host.value, int(self.igtl_port.value)))
+                c, self.igtl_host.value, int(self.igtl_port.value),
+                em_input=PUSH_FRAMES[self.igtl_frame.value]))
             self.export_md = gui.add_markdown("")
 
     def _download(self, client: Any, fmt: str) -> None:

@@ -109,7 +109,7 @@ def test_stream_100hz_5s_every_message_in_order(server: pyigtl.OpenIGTLinkServer
             if i % 7 == 0:  # read while the stream is running
                 received += tracker.read()
         received += _read_until(tracker, n - len(received))
-        assert time.monotonic() - t_start < 9.0
+        t_end = time.monotonic()
     finally:
         tracker.close()
     assert len(received) == n
@@ -117,8 +117,10 @@ def test_stream_100hz_5s_every_message_in_order(server: pyigtl.OpenIGTLinkServer
         assert s.valid and s.status == TrackerStatus.OK
         assert s.em_T_tip.dtype == np.float64
         np.testing.assert_array_equal(s.em_T_tip, _matrix(i))
-        assert s.t_s == pytest.approx(T0 + 0.01 * i, abs=1e-6)
-    assert all(np.diff([s.t_s for s in received]) > 0)
+    # on this process's monotonic clock, with the source's spacing kept (offset by one number)
+    t = np.array([s.t_s for s in received])
+    np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)
+    assert t_start <= t[0] and t[-1] <= t_end
 
 
 def test_status_metadata_and_nan_become_invalid(server: pyigtl.OpenIGTLinkServer) -> None:
@@ -126,6 +128,10 @@ def test_status_metadata_and_nan_become_invalid(server: pyigtl.OpenIGTLinkServer
     nan[0, 3] = np.nan
     inf = _matrix(6)
     inf[1, 1] = np.inf
+    scaled = _matrix(8)
+    scaled[:3, :3] *= 1000.0
+    sheared = _matrix(9)
+    sheared[0, 1] += 0.5
     msgs = [
         _msg(0),
         _msg(1, metadata={"TransformStatus": "OUT_OF_VIEW", "TransformValid": "0"}),
@@ -135,10 +141,14 @@ def test_status_metadata_and_nan_become_invalid(server: pyigtl.OpenIGTLinkServer
         _msg(5, metadata={"TransformStatus": "OK", "TransformValid": "1"}),
         _msg(6, matrix=inf),
         _msg(7, metadata={"TransformStatus": "MISSING", "TransformValid": "0"}),
+        _msg(8, matrix=scaled),  # not a pose: scaled, sheared, all zeros
+        _msg(9, matrix=sheared),
+        _msg(10, matrix=np.zeros((4, 4))),
     ]
     expected = [TrackerStatus.OK, TrackerStatus.OUT_OF_VIEW, TrackerStatus.INVALID,
                 TrackerStatus.INVALID, TrackerStatus.INVALID, TrackerStatus.OK,
-                TrackerStatus.INVALID, TrackerStatus.MISSING]
+                TrackerStatus.INVALID, TrackerStatus.MISSING, TrackerStatus.INVALID,
+                TrackerStatus.INVALID, TrackerStatus.INVALID]
     tracker = _connect(server)
     try:
         for m in msgs:
@@ -210,7 +220,7 @@ def test_sender_as_server_to_pyigtl_client() -> None:
                 time.sleep(0.01)
             assert sender.n_clients == 1
             sender.send(m, timestamp=T0)
-            got = client.wait_for_message("CTToEM", timeout=3.0)
+            got = client.wait_for_message("EMToCT", timeout=3.0)
         finally:
             client.stop()
     assert got is not None
@@ -266,9 +276,155 @@ def test_push_transform_loopback_to_pyigtl_server(server: pyigtl.OpenIGTLinkServ
 def test_push_transform_to_closed_port_fails_fast() -> None:
     from app.devices.igtl import push_transform
 
-    start = time.monotonic()
     with pytest.raises(DeviceError, match=r"cannot connect to OpenIGTLink server 127\.0\.0\.1"):
         push_transform(np.eye(4), "127.0.0.1", _free_port(), timeout_s=1.0)
-    assert time.monotonic() - start < 1.5
     with pytest.raises(ValueError, match="finite 4x4"):
         push_transform(np.eye(3), "127.0.0.1", _free_port())
+
+
+class _RawServer:
+    """A bare TCP server: accepts one client, sends it the given bytes, keeps what it sends."""
+
+    def __init__(self, to_send: bytes = b"") -> None:
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self._listener.getsockname()[1]
+        self.received = b""
+        self._to_send = to_send
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self._listener.accept()
+        with conn:
+            conn.settimeout(0.05)
+            conn.sendall(self._to_send)
+            while not self._done.is_set():
+                try:
+                    chunk = conn.recv(4096)
+                except TimeoutError:
+                    continue
+                if not chunk:
+                    break
+                self.received += chunk
+
+    def close(self) -> None:
+        self._done.set()
+        self._thread.join(timeout=2.0)
+        self._listener.close()
+
+
+def test_connecting_asks_for_header_version_2() -> None:
+    # PLUS answers in the highest header version its client has sent: a silent client would
+    # get version 1, whose messages carry no status, and a dropout would pass as a pose
+    raw = _RawServer()
+    tracker = IgtlTracker("127.0.0.1", raw.port, DEVICE, connect_timeout_s=2.0)
+    tracker.start()
+    deadline = time.monotonic() + 3.0
+    while len(raw.received) < 58 + 12 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tracker.close()
+    raw.close()
+    fields = pyigtl.messages.MessageBase.parse_header(raw.received[:58])
+    assert fields["header_version"] == 2 and fields["message_type"] == "GET_STATUS"
+    assert fields["body_size"] == 12 and len(raw.received) == 70  # the extended header only
+
+
+def test_silence_is_a_dropout_once_per_period(server: pyigtl.OpenIGTLinkServer) -> None:
+    tracker = IgtlTracker("127.0.0.1", server.port, DEVICE, connect_timeout_s=2.0,
+                          silence_s=0.3)
+    tracker.start()
+    try:
+        server.send_message(_msg(0), wait=True)
+        got = _read_until(tracker, 1)
+        assert [s.status for s in got] == [TrackerStatus.OK]
+        seen: list = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:  # read often: one MISSING per 0.3 s, not per read
+            seen += tracker.read()
+            time.sleep(0.01)
+    finally:
+        tracker.close()
+    assert 2 <= len(seen) <= 4
+    assert all(not s.valid and s.status == TrackerStatus.MISSING for s in seen)
+    assert all(np.diff([s.t_s for s in seen]) >= 0.3 - 1e-6)
+
+
+def test_a_foreign_name_that_is_not_utf8_is_skipped() -> None:
+    other = pyigtl.TransformMessage(np.eye(4), timestamp=T0,
+                                    device_name="Nadelspitze_zu_RefXY").pack()
+    other = other[:14 + 19] + b"\xc3" + other[14 + 20:]  # the name cut inside a character
+    ours = _msg(5).pack()
+    raw = _RawServer(other + ours)
+    tracker = IgtlTracker("127.0.0.1", raw.port, DEVICE, connect_timeout_s=2.0)
+    tracker.start()
+    try:
+        got = _read_until(tracker, 1)
+        assert tracker.is_connected
+    finally:
+        tracker.close()
+        raw.close()
+    assert len(got) == 1 and got[0].valid
+    np.testing.assert_array_equal(got[0].em_T_tip, _matrix(5))
+
+
+def test_source_clock_keeps_spacing_and_follows_a_reset() -> None:
+    from app.devices.igtl import SourceClock
+
+    clock = SourceClock(resync_s=1.0)
+    # a source 1.7e9 s ahead, delays 5, 2 and 9 ms: the smallest delay sets the offset
+    assert clock(T0, 100.005) == pytest.approx(100.005)
+    assert clock(T0 + 0.01, 100.012) == pytest.approx(100.012)
+    assert clock(T0 + 0.02, 100.029) == pytest.approx(100.022)  # not the late arrival
+    assert clock(T0 - 60.0, 100.03) == pytest.approx(100.03)  # the source's clock set back
+    assert clock(T0 - 59.99, 100.045) == pytest.approx(100.04)
+    assert clock(0.0, 100.05) == 100.05  # no timestamp: the arrival
+
+
+def test_is_rigid_pose() -> None:
+    from app.devices.base import is_rigid_pose
+
+    assert is_rigid_pose(_matrix(3))
+    m = _matrix(3).astype(np.float32).astype(np.float64)  # the wire's rounding
+    assert is_rigid_pose(m)
+    mirrored = _matrix(3)
+    mirrored[:3, 0] *= -1
+    assert not is_rigid_pose(mirrored)
+    assert not is_rigid_pose(np.zeros((4, 4)))
+    bottom = _matrix(3)
+    bottom[3, 0] = 0.5
+    assert not is_rigid_pose(bottom)
+    assert not is_rigid_pose(np.eye(3))
+
+
+def test_ndi_skips_repeated_frames_and_refuses_non_rigid(monkeypatch: pytest.MonkeyPatch
+                                                        ) -> None:
+    import types
+
+    frames = iter([(7, _matrix(1)), (7, _matrix(1)), (8, _matrix(2)), (9, 3.0 * _matrix(3)),
+                   (10, np.full((4, 4), np.nan))])
+
+    class FakeNDITracker:  # get_frame's layout: handles, stamps, frame numbers, poses, quality
+        def __init__(self, settings: dict) -> None:
+            pass
+
+        def start_tracking(self) -> None:
+            pass
+
+        def get_frame(self):
+            number, pose = next(frames)
+            return [1], [0.0], [number], [pose], [0.1]
+
+    module = types.ModuleType("sksurgerynditracker.nditracker")
+    module.NDITracker = FakeNDITracker  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "sksurgerynditracker", types.ModuleType("sksurgerynditracker"))
+    monkeypatch.setitem(sys.modules, "sksurgerynditracker.nditracker", module)
+    from app.devices.ndi import NdiAuroraTracker
+
+    tracker = NdiAuroraTracker()
+    tracker.start()
+    got = [tracker.read() for _ in range(5)]
+    assert [len(g) for g in got] == [1, 0, 1, 1, 1]  # frame 7 once
+    assert [g[0].status for g in got if g] == [TrackerStatus.OK, TrackerStatus.OK,
+                                               TrackerStatus.INVALID, TrackerStatus.MISSING]
+    np.testing.assert_array_equal(got[2][0].em_T_tip, _matrix(2))

@@ -99,6 +99,9 @@ def test_real_time_follows_the_wall_clock(recorded) -> None:
     t_paused = dev.clock.now()
     wall.t += 10.0
     assert dev.clock.now() == t_paused and dev.tracker.read() == []
+    n_sleeps = len(wall.sleeps)
+    assert dev.camera.read(timeout_s=0.25) is None  # paused: it waits, it does not spin
+    assert wall.sleeps[n_sleeps:] == [pytest.approx(0.25)]
     dev.clock.resume()
     wall.t += 0.05 / 2.0
     assert [s.t_s for s in dev.tracker.read()] == [recorded.em[11].t_s]

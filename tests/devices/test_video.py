@@ -106,3 +106,48 @@ def test_unreadable_file_names_it(tmp_path: Path) -> None:
 def test_read_before_start_raises(video: Path) -> None:
     with pytest.raises(DeviceError, match="not started"):
         VideoCamera(str(video)).read()
+
+
+class _FailingCapture:
+    """A live camera (stand-in for cv2.VideoCapture) that gives two frames, then fails as
+    ``how`` says: an exception from the driver, a 2-channel (raw YUYV) frame, or a failed read."""
+
+    def __init__(self, how: str) -> None:
+        self.how, self.n = how, 0
+
+    def isOpened(self) -> bool:  # noqa: N802 - OpenCV's name
+        return True
+
+    def set(self, *_: object) -> bool:
+        return True
+
+    def read(self):
+        self.n += 1
+        time.sleep(0.005)
+        if self.n <= 2:
+            return True, np.zeros((H, W, 3), np.uint8)
+        if self.how == "raise":
+            raise cv2.error("driver failed")
+        if self.how == "yuyv":
+            return True, np.zeros((H, W, 2), np.uint8)
+        return False, None
+
+    def release(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("how", ["raise", "yuyv", "fail"])
+def test_a_failing_camera_raises_on_every_later_read(how: str,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.devices.video as video_module
+
+    monkeypatch.setattr(video_module.cv2, "VideoCapture", lambda _source: _FailingCapture(how))
+    cam = VideoCamera(0)
+    cam.start()
+    try:
+        assert cam.read(timeout_s=2.0) is not None and cam.read(timeout_s=2.0) is not None
+        for _ in range(3):  # not once and then None, as if the camera were only slow
+            with pytest.raises(DeviceError):
+                cam.read(timeout_s=2.0)
+    finally:
+        cam.close()
