@@ -501,6 +501,11 @@ def cmd_traverse(args: argparse.Namespace) -> int:
 
     res = run_survey(plan, args.out, cfg, case_id=args.case or plan.ct_info.patient_id or "sim",
                      plan_id=str(args.plan), progress=progress)
+    if (res.folder.parent / "sessions.db").is_file():  # a workstation's sessions root
+        from app.sessions import SessionIndex
+
+        SessionIndex(res.folder.parent).update(res.folder)
+        print(f"indexed in {res.folder.parent / 'sessions.db'} (the page's Review tab lists it)")
     st = res.status
     print(f"survey {st.state} in {st.elapsed_s:.1f} s simulated ({kind} perceiver): "
           f"{len(st.landmarks_reached)} landmarks reached ({', '.join(st.landmarks_reached)})"

@@ -176,6 +176,10 @@ class Workflow:
                  sim_seed: int = 0) -> None:
         self.roots = AllowedRoots(ct_roots)
         self.index = SessionIndex(sessions_root)
+        added, forgotten = self.index.sync()  # sessions recorded by `spreg traverse`, say
+        if added or forgotten:
+            logger.info("session index: %d folder(s) added, %d gone folder(s) forgotten", added,
+                     forgotten)
         self.sessions_root = Path(sessions_root)
         self.backend: Backend = backend or SimBackend()
         self.case_id = case_id

@@ -12,7 +12,7 @@ from app.cli import main
 from app.pipeline.metrics import path_traversal_error, target_errors_mm
 from app.pipeline.phantom import SIZES, PhantomConfig, build_phantom, write_phantom
 from app.pipeline.plan import load_plan
-from app.sessions import load_session
+from app.sessions import SessionIndex, load_session
 from app.survey import simulated_patient
 
 
@@ -26,6 +26,7 @@ def small_plan(tmp_path_factory):
 
 def test_traverse_reaches_the_landmarks_records_and_registers(small_plan, tmp_path, capsys):
     out = tmp_path / "session"
+    index = SessionIndex(tmp_path)  # --out under a workstation's sessions root: indexed
     # BronInt too: on this coarse plan the RUL is short, and the registration's confidence
     # asks for 10 mm of trajectory in each of three airways beyond the trachea
     rc = main(["traverse", "--plan", str(small_plan), "--sim", "--seed", "3", "--out", str(out),
@@ -33,6 +34,8 @@ def test_traverse_reaches_the_landmarks_records_and_registers(small_plan, tmp_pa
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "survey done" in text and "confidence high" in text
+    (entry,) = index.list()
+    assert entry.folder == "session" and entry.status == "complete" and "indexed in" in text
     session = load_session(out)
     assert session.status == "complete" and len(session.frames) > 100
     assert session.meta["extra"]["perception"]["kind"] == "oracle"

@@ -630,6 +630,14 @@ def test_review_compares_and_reports_recorded_sessions(tmp_path, phantom_dir, fa
         assert prediction_at(s, 1e9) is None  # the scripted survey records no predictions
 
 
+def test_the_workstation_indexes_sessions_recorded_without_it(tmp_path, phantom_dir):
+    from tests.sessions.synthetic import record_synthetic
+
+    record_synthetic(tmp_path / "sessions" / "by-traverse")  # e.g. spreg traverse --out
+    wf = _wf(tmp_path, phantom_dir)
+    assert [e.session_id for e in wf.index.list()] == ["by-traverse"]
+
+
 def test_prediction_at_matches_the_frame_else_the_time(tmp_path):
     from app.workflow_review import prediction_at
     from tests.sessions.synthetic import record_synthetic

@@ -139,6 +139,30 @@ class SessionIndex:
                 self._upsert(con, e)
         return len(entries)
 
+    def sync(self) -> tuple[int, int]:
+        """Bring the index up to date with the folders under the root, reading only what is
+        new: index every session folder directly under the root that it lacks (a ``spreg
+        traverse --out ROOT/NAME`` session, or one whose indexing was cut short), and forget
+        entries whose folder is gone. Returns (added, forgotten)."""
+        with self._read() as con:
+            known = dict(con.execute("SELECT folder, session_id FROM sessions").fetchall())
+        new = []
+        for sub in sorted(p for p in self.root.iterdir() if p.is_dir()):
+            if sub.name in known or not (sub / SESSION_JSON).is_file():
+                continue
+            try:
+                new.append(self._entry(sub))
+            except (SessionError, ValueError, TypeError) as e:  # one bad folder, not all
+                logger.warning("not indexed: %s: %s", sub, e)
+        gone = [sid for folder, sid in known.items()
+                if not (self.root / folder / SESSION_JSON).is_file()]
+        with self._write() as con:
+            for e in new:
+                self._upsert(con, e)
+            for sid in gone:
+                con.execute("DELETE FROM sessions WHERE session_id = ?", (sid,))
+        return len(new), len(gone)
+
     # ------------------------------------------------------------------ reading
     def list(self, *, case_id: str | None = None, status: str | None = None,
              limit: int | None = None) -> list[SessionEntry]:

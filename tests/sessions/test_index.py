@@ -78,6 +78,23 @@ def test_rebuild_from_folders(tmp_path: Path) -> None:
     assert by_id["odder"].outcome == Status.COMPLETE and by_id["odder"].rms_mm is None
 
 
+def test_sync_adds_unindexed_folders_and_forgets_gone_ones(tmp_path: Path) -> None:
+    index = SessionIndex(tmp_path)
+    SessionRecorder(tmp_path / "kept", SessionMeta("A"), index=index).close()
+    SessionRecorder(tmp_path / "deleted", SessionMeta("A"), index=index).close()
+    record_synthetic(tmp_path / "unindexed", seconds=0.2)  # e.g. written by `spreg traverse`
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "session.json").write_text("{")
+    (tmp_path / "kept" / "session.json").write_text("{")  # indexed ones are not read again
+    for f in sorted((tmp_path / "deleted").iterdir()):
+        f.unlink()
+    (tmp_path / "deleted").rmdir()
+    assert index.sync() == (1, 1)
+    assert sorted(e.session_id for e in index.list()) == ["kept", "unindexed"]
+    assert index.get("unindexed").outcome == "reached"
+    assert index.sync() == (0, 0)
+
+
 def test_two_threads_at_once(tmp_path: Path) -> None:
     for i in range(12):
         SessionRecorder(tmp_path / f"s{i:02d}", SessionMeta(f"c{i % 3}")).close()
