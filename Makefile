@@ -14,7 +14,8 @@ test:
 	@bash scripts/setup.sh --test
 	$(VENV)/bin/python -m pytest
 
-lint: setup
+lint:
+	@bash scripts/setup.sh --test  # ruff is in the test extra
 	$(VENV)/bin/ruff check app tests bench
 
 clean-cache:

@@ -4,9 +4,9 @@
 #   scripts/setup.sh          what the workstation needs
 #   scripts/setup.sh --test   the same plus the test tools (pytest, playwright, Debian's chromium)
 #
-# System packages (libusb-1.0-0 for open3d-cpu; chromium for the browser tests) are installed
-# with apt-get only when run as root on Debian; otherwise the script says what is missing and
-# goes on (browser tests then skip with that reason).
+# System packages (the shared libraries open3d-cpu's libOpen3D.so links against; chromium for
+# the browser tests) are installed with apt-get only when run as root on Debian; otherwise the
+# script says what is missing and goes on (browser tests then skip with that reason).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,7 +17,10 @@ venv=${VENV:-.venv}
 python=${PYTHON:-python3}
 
 # --- system packages -------------------------------------------------------------------------
-apt_pkgs=(libusb-1.0-0)  # open3d-cpu fails to import without it
+# open3d-cpu fails to import without any of these: libOpen3D.so needs libEGL.so.1, libGL.so.1,
+# libX11.so.6, libudev.so.1, libusb-1.0.so.0 and libidn2.so.0 (readelf -d); a minimal Debian
+# lacks libusb-1.0-0, libegl1, libgl1 and libx11-6
+apt_pkgs=(libusb-1.0-0 libegl1 libgl1 libx11-6 libudev1 libidn2-0)
 [ "$want_test" = 1 ] && apt_pkgs+=(chromium)
 missing=()
 for pkg in "${apt_pkgs[@]}"; do
