@@ -203,6 +203,8 @@ class Autopilot:
         self._estop_reason: str | None = None  # an emergency stop pressed before begin()
         self._quit = threading.Event()
         self._threads: list[threading.Thread] = []
+        # why the robot's last stop() failed; the watchdog thread retries it until one succeeds
+        self._stop_unacked: str | None = None
 
     # --- life cycle ----------------------------------------------------------------------------
     def begin(self) -> None:
@@ -261,6 +263,9 @@ class Autopilot:
         self._estop_pending.set()  # before the robot: a tick sending now sends nothing
         try:
             self.robot.stop()
+        except Exception as e:
+            self._stop_unacked = f"{type(e).__name__}: {e}"  # the watchdog thread retries it
+            raise
         finally:
             with self._lock:
                 self._watchdog_at = None  # an emergency stop never resumes by itself
@@ -449,14 +454,30 @@ class Autopilot:
                 what = "camera frame" if frame_age > cfg.watchdog_s else "prediction"
                 age = max(frame_age, pred_age)
             reason = f"watchdog: no {what} for {age * 1000:.0f} ms"
-            try:
-                self.robot.stop()
-            finally:
-                self._watchdog_from, self._watchdog_at = self._state, now
-                self._state = AutopilotState.STOPPED
-                self._reason = reason
+            acknowledged = self._stop_robot()
+            self._watchdog_from, self._watchdog_at = self._state, now
+            self._state = AutopilotState.STOPPED
+            self._reason = reason
         self._event("watchdog", reason)
+        if not acknowledged:  # a robot that may still move: end the survey, keep stopping it
+            self._finish(AutopilotState.ABORTED, reason, estop=True)
         return True
+
+    def _stop_robot(self) -> bool:
+        """``robot.stop()``; False (and the error kept for the retries) when it raised."""
+        try:
+            self.robot.stop()
+        except Exception as e:  # any error: the robot may still be moving
+            logger.error("the robot did not acknowledge stop(): %s", e)
+            self._stop_unacked = f"{type(e).__name__}: {e}"
+            return False
+        self._stop_unacked = None
+        return True
+
+    def _retry_stop(self) -> None:
+        """Retry an unacknowledged stop (watchdog thread); an event says when it took."""
+        if self._stop_robot():
+            self._event("stop_acknowledged", "the robot acknowledged the stop")
 
     def _recover_from_watchdog(self, frame_at: float) -> None:
         """Resume by itself after a watchdog stop when a fresh frame and its prediction came
@@ -465,6 +486,8 @@ class Autopilot:
             at = self._watchdog_at
             if self._state != AutopilotState.STOPPED or at is None or frame_at <= at:
                 return
+            if self._estop_pending.is_set() or self._stop_unacked is not None:
+                return  # an emergency stop came meanwhile, or the stop never took
             self._watchdog_at = None
             if self._clock() - at > self.config.watchdog_recover_s:
                 return
@@ -477,8 +500,18 @@ class Autopilot:
         self._event("watchdog_recovered", "frames and predictions fresh again: resumed")
 
     def _watchdog_loop(self) -> None:
-        while not self._quit.is_set() and not self.finished:
-            self.check_watchdog()
+        """Check the watchdog every poll while the survey runs, and retry a stop the robot did
+        not acknowledge until it does (also after the end); an error never ends the loop."""
+        while not self._quit.is_set():
+            try:
+                if self._stop_unacked is not None:
+                    self._retry_stop()
+                elif self.finished:
+                    break
+                else:
+                    self.check_watchdog()
+            except Exception:
+                logger.exception("watchdog check failed; checking again")
             self._quit.wait(self.config.watchdog_poll_s)
 
     def _control_loop(self) -> None:
@@ -527,8 +560,9 @@ class Autopilot:
     def _dead_man(self, now: float) -> None:
         with self._lock:
             cmd = self._teleop
-            if cmd is not None and now - self._teleop_at > self.config.teleop_timeout_s \
-                    and cmd.insertion_velocity_mm_s != 0.0:
+            moving = cmd is not None and (cmd.insertion_velocity_mm_s != 0.0
+                                          or cmd.roll_rate_rad_s != 0.0)
+            if moving and now - self._teleop_at > self.config.teleop_timeout_s:
                 self._teleop = replace(cmd, insertion_velocity_mm_s=0.0, roll_rate_rad_s=0.0)
                 self._send(self._teleop)
 
@@ -536,13 +570,16 @@ class Autopilot:
         with self._lock:
             if self._state in AutopilotState.FINISHED:
                 return
-            try:
-                if estop:
-                    self.robot.stop()
-                else:
+            if estop:
+                if not self._stop_robot():
+                    reason += (f"; the robot did not acknowledge the stop ({self._stop_unacked}):"
+                               " check it")
+            else:
+                try:
                     self._hold()
-            except DeviceError as e:
-                logger.warning("could not stop the robot cleanly: %s", e)
+                except Exception as e:  # any error: stop it instead
+                    logger.warning("could not hold the robot (%s); stopping it", e)
+                    self._stop_robot()
             self._state = state
             self._reason = reason
             self._t_end = self._clock()

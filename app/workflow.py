@@ -565,15 +565,17 @@ class Workflow:
                                            "route": self._route.describe(),
                                            "perception": describe_perceiver(perceiver)})
         rec = SessionRecorder(folder, meta, index=self.index, clock=dev.clock)
+        with self._lock:  # at once: a failure from here on aborts this session, never orphans it
+            self._recorder, self._session_folder = rec, folder
         ap = self.backend.make_autopilot(dev, plan, self._route, perceiver, rec)
         with self._lock:
-            self._recorder, self._session_folder, self._autopilot = rec, folder, ap
+            self._autopilot = ap
             estop, stop = self._estop, self._stop_request
         rec.record_event("workflow", "drive started", {"speed": self._speed})
         if estop is not None:  # pressed while the devices were opening: it starts stopped
             ap.emergency_stop(estop)
         ap.start()
-        if estop is None and stop is not None:
+        if stop is not None:  # Stop pressed meanwhile (with or without an emergency stop)
             ap.stop(stop)
 
     def _finish_drive(self) -> None:
@@ -677,10 +679,12 @@ class Workflow:
     def emergency_stop(self, client: Client, reason: str = "emergency stop") -> None:
         """Stop the robot now. Any connected client may press it (never refused)."""
         why = f"{reason} (pressed by client {client})"
-        with self._lock:
-            ap, dev = self._autopilot, self._devices
-            if ap is None:
-                self._estop = why
+        ap, dev = self._autopilot, self._devices  # no lock first: never wait on a page refresh
+        if ap is None:
+            with self._lock:
+                ap, dev = self._autopilot, self._devices
+                if ap is None:
+                    self._estop = why
         if ap is not None:
             ap.emergency_stop(why)  # stops the robot in this thread first
         elif dev is not None and dev.robot is not None:  # real devices may have no robot
@@ -973,12 +977,14 @@ class Workflow:
 
     def snapshot(self, *, deidentify: bool = False) -> WorkflowSnapshot:
         """The whole state now (see :class:`WorkflowSnapshot`)."""
+        ap = self._autopilot  # its status outside our lock: an emergency stop takes ours
+        live = ap.status() if ap is not None and self._final_drive is None else None
         with self._lock:
             plan = self._plan
             summary = "" if plan is None else self._steps[Step.PLAN].message
             drive = self._final_drive
-            if drive is None and self._autopilot is not None:
-                drive = self._drive_view(self._autopilot.status())
+            if drive is None and live is not None and ap is self._autopilot:
+                drive = self._drive_view(live)
             kind = self._model_kind
             return WorkflowSnapshot(
                 revision=self._revision,

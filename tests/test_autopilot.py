@@ -353,3 +353,64 @@ def test_an_airway_given_up_ends_the_route_as_done_with_what_was_not_reached():
     st = ap.status()
     assert ap.state == AutopilotState.DONE and st.landmarks_skipped == ("RUL",)
     assert st.reason == "route ended; not reached: RUL" and st.target_name == "RMB"
+
+
+class StopFailsRobot(FakeRobot):
+    """A robot whose first ``failures`` stop() calls raise (a lost link, a driver bug)."""
+
+    def __init__(self, clock, failures: int) -> None:
+        super().__init__(clock)
+        self.failures = failures
+
+    def stop(self) -> None:
+        if self.failures > 0:
+            self.failures -= 1
+            raise OSError("link to the robot lost")
+        super().stop()
+
+
+def test_a_stop_the_robot_refuses_ends_the_survey_and_is_retried_until_it_takes():
+    clock = time.monotonic
+    tree = small_tree()
+    rob = StopFailsRobot(clock, failures=3)
+    perc = StraightAhead()
+    ap = Autopilot(FakeCamera(clock), FakeTracker(clock), rob, tree, plan_route(tree), perc,
+                   config=AutopilotConfig(watchdog_s=0.2, watchdog_poll_s=0.02), clock=clock)
+    ap.start()
+    try:
+        deadline = time.monotonic() + 10
+        while not rob.commands and time.monotonic() < deadline:
+            time.sleep(0.01)
+        perc.hang.set()  # the watchdog fires; its stop() raises
+        assert rob.stopped.wait(10.0), "the failed stop was never retried"
+        assert ap.wait(5.0) and ap.state == AutopilotState.ABORTED
+        reason = ap.status().reason
+        assert "watchdog" in reason and "did not acknowledge the stop" in reason
+        assert "link to the robot lost" in reason
+    finally:
+        perc.release.set()
+        ap.close()
+
+
+def test_dead_man_also_stops_a_roll_only_teleop_command():
+    ap, clock, _, rob, _ = make(config=AutopilotConfig(teleop_timeout_s=0.5))
+    ap.begin()
+    run_ticks(ap, clock, 2)
+    ap.take_over()
+    ap.teleop(RobotCommand(0.0, 0.8, 0.0, 0.0))
+    assert rob.commands[-1].roll_rate_rad_s == pytest.approx(0.8)
+    run_ticks(ap, clock, 10)  # 0.67 s without a new command
+    assert rob.commands[-1].roll_rate_rad_s == 0.0
+
+
+def test_watchdog_recovery_never_releases_an_emergency_stop_pressed_meanwhile():
+    ap, clock, cam, rob, _ = make(config=AutopilotConfig(watchdog_s=0.2, watchdog_recover_s=2.0))
+    ap.begin()
+    run_ticks(ap, clock, 5)
+    cam.live = False
+    run_ticks(ap, clock, 4, dt=0.1)  # a watchdog stop, which would recover by itself...
+    assert ap.state == AutopilotState.STOPPED
+    ap._estop_pending.set()  # ...but an emergency stop has begun (its robot.stop() next)
+    cam.live = True
+    run_ticks(ap, clock, 3)
+    assert ap.state == AutopilotState.STOPPED and rob.stopped.is_set()  # still latched

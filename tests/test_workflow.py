@@ -399,7 +399,8 @@ def test_emergency_stop_from_any_client_stops_the_robot_and_keeps_the_samples(
     v = _wait(wf, Step.DRIVE, StepStatus.DONE)
     assert v.message.startswith("stopped") and v.error is None
     (entry,) = SessionIndex(tmp_path / "sessions").list()
-    assert entry.status == "recording"  # kept open for its registration
+    assert entry.status == "recording"  # kept open for its registration...
+    assert entry.outcome == "stopped"  # ...with the drive's outcome already saved
     wf.close()
     (entry,) = SessionIndex(tmp_path / "sessions").list()
     assert entry.status == "complete" and entry.outcome == "stopped"
@@ -415,20 +416,76 @@ def index_folder(tmp_path: Path, entry) -> Path:
     return SessionIndex(tmp_path / "sessions").folder_of(entry.session_id)
 
 
+@pytest.mark.parametrize("stop_too", [False, True])
 def test_emergency_stop_while_the_devices_open_is_applied_at_start(tmp_path, phantom_dir,
-                                                                     fast_plan):
+                                                                     fast_plan, stop_too):
     backend = ScriptedBackend(hold_at=50, open_delay_s=0.3)
     wf = _wf(tmp_path, phantom_dir, backend)
     _to_model(wf, phantom_dir)
     wf.start_drive(OP)
     wf.emergency_stop(OP)
-    end = time.monotonic() + 10
-    while wf.snapshot().step(Step.DRIVE).error is None and time.monotonic() < end:
-        time.sleep(0.02)
-    assert "emergency stop" in wf.snapshot().step(Step.DRIVE).error
+    if stop_too:  # Stop pressed too before the autopilot exists: not lost
+        wf.stop_drive(OP)
+    else:
+        end = time.monotonic() + 10
+        while wf.snapshot().step(Step.DRIVE).error is None and time.monotonic() < end:
+            time.sleep(0.02)
+        assert "emergency stop" in wf.snapshot().step(Step.DRIVE).error
+        wf.stop_drive(OP)
+    v = _wait(wf, Step.DRIVE, StepStatus.DONE, StepStatus.FAILED, timeout_s=20)
+    assert v.status is StepStatus.DONE and v.message.startswith("stopped")
     assert backend.robots[0].stops == 1
+
+
+def _driving_held_at(tmp_path, phantom_dir, n: int) -> tuple[Workflow, ScriptedBackend]:
+    """A workflow driving, held running after ``n`` EM samples."""
+    backend = ScriptedBackend(hold_at=n)
+    wf = _wf(tmp_path, phantom_dir, backend)
+    _to_model(wf, phantom_dir)
+    wf.start_drive(OP)
+    _wait_samples(wf, n)
+    return wf, backend
+
+
+def test_emergency_stop_does_not_wait_for_the_workflow_lock(tmp_path, phantom_dir, fast_plan):
+    wf, backend = _driving_held_at(tmp_path, phantom_dir, 100)
+    held, release = threading.Event(), threading.Event()
+
+    def hold_lock() -> None:  # e.g. a page refresh taking a while under the lock
+        with wf._lock:
+            held.set()
+            release.wait(10.0)
+
+    th = threading.Thread(target=hold_lock)
+    th.start()
+    try:
+        assert held.wait(5.0)
+        pressed = threading.Thread(target=wf.emergency_stop, args=(OBS,))
+        pressed.start()
+        end = time.monotonic() + 5.0
+        while backend.robots[0].stops == 0 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert backend.robots[0].stops == 1  # stopped while the lock was still held
+    finally:
+        release.set()
+        th.join()
+    pressed.join(5.0)
     wf.stop_drive(OP)
     _wait(wf, Step.DRIVE, StepStatus.DONE)
+
+
+def test_a_drive_that_cannot_start_aborts_its_session(tmp_path, phantom_dir, fast_plan):
+    class NoAutopilot(ScriptedBackend):
+        def make_autopilot(self, devices, plan, route, perceiver, recorder):
+            raise RuntimeError("perceiver failed to load")
+
+    wf = _wf(tmp_path, phantom_dir, NoAutopilot())
+    _to_model(wf, phantom_dir)
+    wf.start_drive(OP)
+    v = _wait(wf, Step.DRIVE, StepStatus.FAILED, StepStatus.DONE)
+    assert v.status is StepStatus.FAILED and "perceiver failed to load" in v.error
+    (entry,) = SessionIndex(tmp_path / "sessions").list()
+    assert entry.status == "aborted"  # not left "recording"
 
 
 def test_pause_manual_and_stop(tmp_path, phantom_dir, fast_plan):
@@ -467,11 +524,7 @@ def test_a_drive_that_cannot_start_fails_with_a_hint(tmp_path, phantom_dir, fast
 
 
 def test_too_short_a_survey_fails_registration_with_a_hint(tmp_path, phantom_dir, fast_plan):
-    backend = ScriptedBackend(hold_at=10)
-    wf = _wf(tmp_path, phantom_dir, backend)
-    _to_model(wf, phantom_dir)
-    wf.start_drive(OP)
-    _wait_samples(wf, 10)
+    wf, _ = _driving_held_at(tmp_path, phantom_dir, 10)
     wf.stop_drive(OP)
     _wait(wf, Step.DRIVE, StepStatus.DONE)
     wf.start_register(OP)

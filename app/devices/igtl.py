@@ -48,6 +48,7 @@ frame) in mm, as streamed; it is widened from the wire's float32 to float64.
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import threading
@@ -125,24 +126,31 @@ class SourceClock:
     """Maps a sender's timestamps onto ``time.monotonic()``.
 
     The offset is the smallest reception-minus-source difference seen (the fastest message's
-    delay): a mapped time is never later than its reception, and the source's spacing is kept.
-    When a difference exceeds the offset by more than ``resync_s`` (the sender's clock was set
-    back, or the network held a message that long) the offset is taken anew from it.
+    delay): a mapped time is never later than its reception, and the source's spacing is kept
+    except where a faster message lowers the offset (a step shorter by the difference, rare
+    after the first messages). Mapped times never go back: a lower offset that would put a
+    message before the previous one gives it the previous one's time. When a difference
+    exceeds the offset by more than ``resync_s`` (the sender's clock was set back, or the
+    network held a message that long) the offset is taken anew from it.
     """
 
     def __init__(self, resync_s: float = 1.0) -> None:
         self.resync_s = float(resync_s)
         self.offset_s: float | None = None
+        self._last = -math.inf
 
     def __call__(self, t_source_s: float, t_received_s: float) -> float:
         """The monotonic time of a message stamped ``t_source_s`` (0: none) that arrived at
         ``t_received_s``."""
         if not (t_source_s > 0.0 and np.isfinite(t_source_s)):
-            return t_received_s
-        d = t_received_s - t_source_s
-        if self.offset_s is None or d < self.offset_s or d > self.offset_s + self.resync_s:
-            self.offset_s = d
-        return t_source_s + self.offset_s
+            t = t_received_s
+        else:
+            d = t_received_s - t_source_s
+            if self.offset_s is None or d < self.offset_s or d > self.offset_s + self.resync_s:
+                self.offset_s = d
+            t = t_source_s + self.offset_s
+        self._last = max(t, self._last)
+        return self._last
 
 
 def _parse_header(header: bytes) -> dict:

@@ -142,13 +142,17 @@ class SessionIndex:
     def sync(self) -> tuple[int, int]:
         """Bring the index up to date with the folders under the root, reading only what is
         new: index every session folder directly under the root that it lacks (a ``spreg
-        traverse --out ROOT/NAME`` session, or one whose indexing was cut short), and forget
-        entries whose folder is gone. Returns (added, forgotten)."""
+        traverse --out ROOT/NAME`` session, or one whose indexing was cut short), read again
+        those indexed as still recording (ended, or cut short, since), and forget entries whose
+        folder is gone. Returns (added or refreshed, forgotten)."""
         with self._read() as con:
             known = dict(con.execute("SELECT folder, session_id FROM sessions").fetchall())
+            recording = {f for (f,) in con.execute(
+                "SELECT folder FROM sessions WHERE status = 'recording'").fetchall()}
         new = []
         for sub in sorted(p for p in self.root.iterdir() if p.is_dir()):
-            if sub.name in known or not (sub / SESSION_JSON).is_file():
+            if (sub.name in known and sub.name not in recording) \
+                    or not (sub / SESSION_JSON).is_file():
                 continue
             try:
                 new.append(self._entry(sub))

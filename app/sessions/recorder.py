@@ -285,13 +285,18 @@ class SessionRecorder:
         return path
 
     def set_summary(self, **values: object) -> None:
-        """Merge outcome figures into the summary stored on close (and shown by the index).
+        """Merge outcome figures into the summary, and save ``session.json`` with it now (and
+        the index), so that a crash before :meth:`close` does not lose the outcome.
 
         Known keys: ``outcome`` (str), ``target_error_mm``, ``rms_mm``, ``completion_time_s``
         (float), ``landmarks_reached`` (int); others are kept as they are.
         """
         with self._state_lock:
             self._summary.update(F.jsonable(values))
+            if self.closed:
+                return
+            self._write_session_json()
+        self._update_index()
 
     def flush(self) -> None:
         """Flush and fsync every stream now (the timer does this every ``flush_interval_s``)."""

@@ -10,6 +10,8 @@ Drive records a manual survey), and serve it with
 from __future__ import annotations
 
 import os
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -61,10 +63,17 @@ def build_serve(ct_roots: Sequence[str | os.PathLike], *, host: str = "127.0.0.1
     return WorkstationApp(wf, title="SpReg workstation", note=note, host=host, port=port)
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def serve_forever(app: WorkstationApp, host: str) -> None:
-    """Print the address and serve until Ctrl-C."""
+    """Print the address and serve until Ctrl-C or SIGTERM (``kill``, systemd, docker
+    stop), either of which stops a running drive and closes its session before exiting."""
     shown = "localhost" if host in ("127.0.0.1", "localhost") else host
     print(f"SpReg workstation at http://{shown}:{app.port}  (Ctrl-C to stop)")
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
     try:
         while True:
             time.sleep(3600)

@@ -117,9 +117,12 @@ def test_stream_100hz_5s_every_message_in_order(server: pyigtl.OpenIGTLinkServer
         assert s.valid and s.status == TrackerStatus.OK
         assert s.em_T_tip.dtype == np.float64
         np.testing.assert_array_equal(s.em_T_tip, _matrix(i))
-    # on this process's monotonic clock, with the source's spacing kept (offset by one number)
+    # on this process's monotonic clock, in order, with the source's spacing kept (offset by
+    # one number) except at the few messages that arrived faster than all before them
     t = np.array([s.t_s for s in received])
-    np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)
+    steps = np.diff(t)
+    assert np.all(steps >= 0.0)
+    assert np.mean(np.abs(steps - 0.01) < 1e-6) >= 0.95
     assert t_start <= t[0] and t[-1] <= t_end
 
 
@@ -379,6 +382,11 @@ def test_source_clock_keeps_spacing_and_follows_a_reset() -> None:
     assert clock(T0 - 60.0, 100.03) == pytest.approx(100.03)  # the source's clock set back
     assert clock(T0 - 59.99, 100.045) == pytest.approx(100.04)
     assert clock(0.0, 100.05) == 100.05  # no timestamp: the arrival
+    # a first message held 50 ms, then faster ones: the offset drops, time never goes back
+    clock = SourceClock(resync_s=1.0)
+    got = [clock(T0 + ds, r) for ds, r in ((0.0, 100.050), (0.01, 100.025), (0.02, 100.040),
+                                           (0.05, 100.070))]
+    assert got == pytest.approx([100.050, 100.050, 100.050, 100.065])
 
 
 def test_is_rigid_pose() -> None:

@@ -93,6 +93,13 @@ def test_sync_adds_unindexed_folders_and_forgets_gone_ones(tmp_path: Path) -> No
     assert sorted(e.session_id for e in index.list()) == ["kept", "unindexed"]
     assert index.get("unindexed").outcome == "reached"
     assert index.sync() == (0, 0)
+    # indexed while recording, ended without the index (a crash, another process): read again
+    rec = SessionRecorder(tmp_path / "ended", SessionMeta("A"))
+    index.update(tmp_path / "ended")
+    rec.close({"outcome": "done"})
+    assert index.get("ended").status == Status.RECORDING
+    assert index.sync() == (1, 0)
+    assert (index.get("ended").status, index.get("ended").outcome) == (Status.COMPLETE, "done")
 
 
 def test_two_threads_at_once(tmp_path: Path) -> None:

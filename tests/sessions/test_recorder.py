@@ -264,3 +264,14 @@ def test_killed_recorder_loses_at_most_one_second(tmp_path: Path) -> None:
         assert s.frames.index.tolist() == list(range(len(s.frames)))
         last = s.frame(len(s.frames) - 1)
         assert_same_image(last.image, frame_image(len(s.frames) - 1))
+
+
+def test_set_summary_saves_the_outcome_before_the_session_ends(tmp_path: Path) -> None:
+    from app.sessions.reader import read_session_json
+
+    rec = SessionRecorder(tmp_path / "s", SessionMeta("case"))
+    rec.set_summary(outcome="done", completion_time_s=42.0)
+    meta = read_session_json(tmp_path / "s")  # a crash from here on keeps the outcome
+    assert meta["status"] == "recording"
+    assert meta["summary"] == {"outcome": "done", "completion_time_s": 42.0}
+    rec.close()

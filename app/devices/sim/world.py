@@ -16,6 +16,7 @@ stepped surveys. Two doors lead out:
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import deque
@@ -40,6 +41,8 @@ from app.devices.sim.tracker import EmNoiseConfig, SimEmTrackerCore
 from app.pipeline.phantom import PhantomTruth
 from app.pipeline.plan import Plan
 from app.pipeline.render import CameraModel
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "GroundTruth",
@@ -123,6 +126,16 @@ class SimWorld:
         self._path = [self._robot.tip_position_ct]
         self._last_tip = self._robot.tip_position_ct
         self._last_tip_t = 0.0
+        self.failure: str | None = None  # why the world stopped stepping (a driver error)
+
+    def fail(self, reason: str) -> None:
+        """Mark the world dead: its devices' reads raise :class:`DeviceError` from now on, so
+        a traversal on it stops instead of waiting for time that never comes."""
+        self.failure = reason
+
+    def _check_alive(self) -> None:
+        if self.failure is not None:
+            raise DeviceError(f"the simulator stopped: {self.failure}")
 
     @property
     def t_s(self) -> float:
@@ -213,6 +226,7 @@ class _SimCamera:
     def read(self, timeout_s: float = 1.0) -> CameraFrame | None:
         """The newest frame not read yet (older unread ones are dropped, as a grabber does)."""
         world = self.__world
+        world._check_alive()
         with world._lock:  # the frame and the moment it was taken, with no step between
             frames = world._frames
             if not frames or frames[-1].index == self.__last:
@@ -236,6 +250,7 @@ class _SimTracker:
     def start(self) -> None: ...
 
     def read(self) -> list[TrackerSample]:
+        self.__world._check_alive()
         buf = self.__world._em_buffer
         with self.__world._lock:
             out = list(buf)
@@ -260,6 +275,7 @@ class _SimRobot:
         self.__world._robot.set_command(cmd)
 
     def state(self) -> RobotState:
+        self.__world._check_alive()
         return self.__world._robot.state(self.__world.t_s)
 
     def stop(self) -> None:
@@ -344,8 +360,13 @@ class RealTimeDriver:
         held0 = self.dropped_s + self.waited_s  # a restart does not hold the world for these
 
         def run() -> None:
-            while not self._stop.is_set():
-                self.tick(wall0 + (self.dropped_s + self.waited_s - held0) / self.speed, sim0)
+            try:
+                while not self._stop.is_set():
+                    self.tick(wall0 + (self.dropped_s + self.waited_s - held0) / self.speed,
+                              sim0)
+            except Exception as e:  # the world is frozen: its devices say so from now on
+                logger.exception("the simulator's real-time driver failed")
+                self.world.fail(f"{type(e).__name__}: {e}")
 
         self._thread = threading.Thread(target=run, name="spreg-sim", daemon=True)
         self._thread.start()

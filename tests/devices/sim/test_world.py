@@ -362,3 +362,30 @@ def test_a_batch_renders_only_its_newest_frame(anatomy):
     for _ in range(10):
         world.step()  # one step at a time: every frame due is rendered
     assert len(calls) == 1 + 3
+
+
+def test_a_failed_driver_makes_the_devices_raise_instead_of_freezing(anatomy, monkeypatch):
+    import time as _time
+
+    from app.devices.base import DeviceError
+    from app.devices.sim.world import RealTimeDriver
+
+    world = SimWorld(anatomy, SimConfig(with_camera=False))
+    dev = world.devices()
+    dev.tracker.read()  # alive: reads work
+
+    def broken_step(n: int = 1) -> None:
+        raise FloatingPointError("contact solver diverged")
+
+    monkeypatch.setattr(world, "step", broken_step)
+    driver = RealTimeDriver(world, sleep=lambda s: _time.sleep(0.001))
+    driver.start()
+    deadline = _time.monotonic() + 5.0
+    while world.failure is None and _time.monotonic() < deadline:
+        _time.sleep(0.005)
+    driver.stop()
+    assert world.failure is not None and "contact solver diverged" in world.failure
+    for read in (dev.tracker.read, dev.robot.state):
+        with pytest.raises(DeviceError, match="the simulator stopped: .*contact solver"):
+            read()
+    dev.robot.stop()  # stopping still works
