@@ -160,6 +160,8 @@ def cmd_register(args: argparse.Namespace) -> int:
     else:
         target = args.centerline
     traj = read_trajectory_csv(args.trajectory)
+    for note in traj.notes:
+        print(f"note: {args.trajectory}: {note}", file=sys.stderr)
     cl = read_centerline_csv(target)
     res = da_icp(traj.positions_em, cl.points_ct, cl.directions,
                  trajectory_directions=traj.tool_z_em(), trajectory_valid=traj.valid,

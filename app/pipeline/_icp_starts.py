@@ -8,7 +8,9 @@ from numpy.typing import NDArray
 
 from app.pipeline.transforms import rotation_about_axis
 
-__all__ = ["axis_starts", "trachea_starts"]
+__all__ = ["MIN_AXIS_MM", "axis_starts", "trachea_starts"]
+
+MIN_AXIS_MM = 5.0  # trachea starts need the head and the trachea to span at least this
 
 
 def axis_starts(b: NDArray, c: NDArray, roll_steps: int) -> list[NDArray]:
@@ -35,17 +37,31 @@ def axis_starts(b: NDArray, c: NDArray, roll_steps: int) -> list[NDArray]:
 
 
 def trachea_starts(b: NDArray, trachea_ct: NDArray, roll_steps: int,
-                    first_mm: float = 30.0) -> list[NDArray]:
-    """Starts that put the trajectory's first ``first_mm`` (the scope enters through the
-    trachea) along the upper trachea, pointing distally, turned about it in ``roll_steps``
-    steps."""
+                   first_mm: float = 30.0, skips_mm: tuple[float, ...] = (0.0, 20.0, 40.0)
+                   ) -> list[NDArray]:
+    """Starts that put ``first_mm`` of the trajectory (the scope enters through the trachea)
+    along the upper trachea, pointing distally, turned about it in ``roll_steps`` steps: its
+    first ``first_mm``, and the ``first_mm`` after ``skips_mm`` each (a recording begun in the
+    mouth or the tube, before the trachea)."""
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(b, axis=0), axis=1))])
-    head = b[arc <= first_mm]
+    out: list[NDArray] = []
+    for skip in skips_mm:
+        if skip == 0.0 or arc[-1] > skip + first_mm:
+            out += _trachea_starts(b[(arc >= skip) & (arc <= skip + first_mm)], trachea_ct,
+                                   roll_steps, first_mm)
+    return out
+
+
+def _trachea_starts(head: NDArray, trachea_ct: NDArray, roll_steps: int,
+                    first_mm: float) -> list[NDArray]:
+    """:func:`trachea_starts` for one stretch ``head`` of the trajectory."""
     if len(head) < 5:
         return []
     axis_b = head[-1] - head[0]
-    axis_b /= np.linalg.norm(axis_b)
     axis_c = trachea_ct[-1] - trachea_ct[0]
+    if min(np.linalg.norm(axis_b), np.linalg.norm(axis_c)) < MIN_AXIS_MM:
+        return []  # a head that comes back where it began, or a point-like trachea: no axis
+    axis_b /= np.linalg.norm(axis_b)
     axis_c /= np.linalg.norm(axis_c)
     v = np.cross(axis_b, axis_c)
     cos = float(np.clip(axis_b @ axis_c, -1.0, 1.0))

@@ -26,6 +26,7 @@ Traversal and registration measures follow the SpReg paper (section III):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -232,7 +233,8 @@ def target_errors_mm(ct_T_em: NDArray, true_ct_T_em: NDArray, targets_ct: NDArra
 
 @dataclass(frozen=True)
 class PairedComparison:
-    """``a - b`` over paired cases: mean, SD, and the two tests' p-values."""
+    """``a - b`` over paired cases: mean, SD, and the two tests' p-values; ``n`` pairs used,
+    ``n_dropped`` left out for a non-finite value on either side (a failed case)."""
 
     n: int
     mean_a: float
@@ -241,22 +243,29 @@ class PairedComparison:
     sd_difference: float
     t_test_p: float
     wilcoxon_p: float
+    n_dropped: int = 0
 
 
 def compare_paired(a: NDArray, b: NDArray) -> PairedComparison:
-    """Paired t-test and Wilcoxon signed-rank test of ``a`` against ``b`` (NaN p when n < 2 or
-    every difference is zero)."""
+    """Paired t-test and Wilcoxon signed-rank test of ``a`` against ``b`` (NaN p when fewer
+    than 2 pairs or every difference is zero). Pairs with a NaN or infinite value are left
+    out and counted in ``n_dropped``; with none left the means are NaN."""
     from scipy import stats
 
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
         raise ValueError(f"need two equal-length 1-D samples, got {a.shape} and {b.shape}")
+    keep = np.isfinite(a) & np.isfinite(b)
+    dropped = int((~keep).sum())
+    a, b = a[keep], b[keep]
     d = a - b
     n = len(d)
     t_p = w_p = float("nan")
     if n >= 2 and np.any(d != 0):
         t_p = float(stats.ttest_rel(a, b).pvalue)
         w_p = float(stats.wilcoxon(a, b).pvalue)
+    if n == 0:
+        return PairedComparison(0, math.nan, math.nan, math.nan, math.nan, t_p, w_p, dropped)
     return PairedComparison(n, float(a.mean()), float(b.mean()), float(d.mean()),
-                            float(d.std(ddof=1)) if n > 1 else 0.0, t_p, w_p)
+                            float(d.std(ddof=1)) if n > 1 else 0.0, t_p, w_p, dropped)

@@ -1,6 +1,7 @@
 """DA-ICP: direction-aware ICP of an EM trajectory to the CT airway centerline (paper eqs. 11-13).
 
-Preprocessing: samples with a NaN/inf position (or direction) or flagged invalid are dropped;
+Preprocessing: samples with a NaN/inf position (or direction), a coordinate beyond
+``MAX_COORDINATE_MM`` (a tracker glitch: 100 m) or flagged invalid are dropped;
 the rest are thinned in time order to points at least ``thin_mm`` apart (the paper's 1 mm); fewer
 than ``min_points`` left is refused with :class:`RegistrationError`.
 
@@ -24,17 +25,18 @@ Convergence: the alternation stops when a step moves every trajectory point by l
 then removes the small bias the orientation term leaves at the optimum (near it, neighbours with
 a better-agreeing direction pull the fit sideways).
 
-Global initialisation: with the trachea's centerline the survey is assumed to start in the
-trachea (as the traversal does): the trajectory's first 30 mm are laid along the upper trachea
-and turned about it in ``2 * roll_steps`` steps; without it, the principal axes of trajectory and
-centerline are matched in the four proper ways, each turned about the main axis in
-``roll_steps`` steps. All starts run ``coarse_iterations`` at once (batched) on a subsample of
-about ``coarse_points``; the ``refine_best`` best by a robust score (capped RMS plus orientation
-disagreement), each rotated by over ``distinct_deg`` from the better ones (near copies of one
-pose would leave no alternative to compare with), run to convergence on about
-``refine_points``, and the best of those runs to
-convergence on every point. The quality report (:mod:`app.pipeline.registration_quality`)
-includes the score gap to the best distinct hypothesis (rotated by over ``distinct_deg``).
+Global initialisation: the principal axes of trajectory and centerline matched in the four
+proper ways, each turned about the main axis in ``roll_steps`` steps; with the trachea's
+centerline, also starts that assume the survey begins in the trachea (as the traversal does):
+the trajectory's first 30 mm laid along the upper trachea and turned about it in
+``2 * roll_steps`` steps (the axis starts stay: a recording begun before the trachea, in the
+mouth or the tube, misleads these). All starts run ``coarse_iterations`` at once (batched) on
+a subsample of about ``coarse_points``; the ``refine_best`` best by a robust score (capped
+RMS plus orientation disagreement), each rotated by over ``distinct_deg`` from the better ones
+(near copies of one pose would leave no alternative to compare with), run to convergence on
+about ``refine_points``, and the best of those runs to convergence on every point. The
+quality report (:mod:`app.pipeline.registration_quality`) includes the score gap to the best
+distinct hypothesis (rotated by over ``distinct_deg``).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from app.pipeline._icp_starts import axis_starts, trachea_starts
 from app.pipeline.registration_quality import QualityConfig, RegistrationQuality, assess_quality
 
 __all__ = [
+    "MAX_COORDINATE_MM",
     "DaIcpConfig",
     "PreparedTrajectory",
     "RegistrationError",
@@ -59,6 +62,11 @@ __all__ = [
     "principal_directions",
     "thin_trajectory",
 ]
+
+
+#: A sample with a coordinate beyond this (100 m) is a tracker glitch: dropped as invalid
+#: (its square would overflow the nearest-neighbour search).
+MAX_COORDINATE_MM = 1e5
 
 
 class RegistrationError(ValueError):
@@ -173,7 +181,7 @@ def prepare_trajectory(points: ArrayLike, tool_z: ArrayLike | None = None, *,
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise RegistrationError(f"trajectory must have shape (N, 3), got {p.shape}")
-    ok = np.all(np.isfinite(p), axis=1)
+    ok = np.all(np.isfinite(p), axis=1) & np.all(np.abs(p) < MAX_COORDINATE_MM, axis=1)
     z = None
     if tool_z is not None:
         z = np.asarray(tool_z, dtype=np.float64)
@@ -291,9 +299,9 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
             starts = [check_ct_T_em(init_ct_T_em, "init_ct_T_em", atol=1e-6)]
         except ExportError as e:
             raise RegistrationError(str(e)) from e
-    elif trachea_ct is not None:
+    elif trachea_ct is not None:  # the axis starts too: the recording may begin before it
         starts = trachea_starts(b, np.asarray(trachea_ct, dtype=np.float64),
-                                2 * cfg.roll_steps) or axis_starts(b, c, cfg.roll_steps)
+                                2 * cfg.roll_steps) + axis_starts(b, c, cfg.roll_steps)
     else:
         starts = axis_starts(b, c, cfg.roll_steps)
     opts = dict(trim_fraction=cfg.trim_fraction, k=cfg.k_candidates,

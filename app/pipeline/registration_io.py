@@ -64,6 +64,7 @@ class Trajectory:
     quaternions_wxyz: NDArray[np.float64]
     quality: NDArray[np.float64]
     valid: NDArray[np.bool_]
+    notes: tuple[str, ...] = ()  # what the reader did (a cut-short last row dropped)
 
     def tool_z_em(self) -> NDArray[np.float64]:
         """(N, 3) the sensor's +z axis (distal) in ``em``; NaN rows where there is no pose."""
@@ -86,15 +87,21 @@ class Centerline:
     generations: NDArray[np.int64]
 
     def trachea(self) -> NDArray[np.float64] | None:
-        """The trachea's points (branch 0, generation 0) in file order, or None."""
+        """The trachea's points (branch 0, generation 0) from its top down, or None: in file
+        order unless their tangents say the file lists them from the carina up."""
         sel = (self.branch_ids == 0) & (self.generations == 0)
-        return self.points_ct[sel] if sel.sum() >= 5 else None
+        if sel.sum() < 5:
+            return None
+        pts = self.points_ct[sel]
+        if float(self.directions[sel].mean(axis=0) @ (pts[-1] - pts[0])) < 0:
+            pts = pts[::-1]  # listed distal to proximal: tangents point the other way
+        return pts
 
 
 def _read_rows(path: Path, required: tuple[str, ...], what: str
                ) -> tuple[list[str], list[list[str]]]:
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # a BOM (Excel) is fine
             rows = list(csv.reader(f))
     except FileNotFoundError:
         raise RegistrationError(f"{what} file not found: {path}") from None
@@ -126,6 +133,11 @@ def read_trajectory_csv(path: str | os.PathLike) -> Trajectory:
     path = Path(path)
     header, rows = _read_rows(path, _TRAJ_REQUIRED, "trajectory")
     cols = {name: header.index(name) for name in header}
+    notes: list[str] = []
+    if rows and len(rows[-1]) < len(header):  # a recording cut by a crash: its last line
+        notes.append(f"dropped the last row ({len(rows[-1])} of {len(header)} cells: file cut "
+                     "short)")
+        rows = rows[:-1]
     data = np.full((len(rows), 10), np.nan)
     names = (*_TRAJ_REQUIRED, "quality", "valid")
     for n, row in enumerate(rows):
@@ -145,7 +157,7 @@ def read_trajectory_csv(path: str | os.PathLike) -> Trajectory:
     valid = np.all(np.isfinite(data[:, 1:8]), axis=1)
     if "valid" in cols:
         valid &= data[:, 9] == 1
-    return Trajectory(t, data[:, 1:4], data[:, 4:8], data[:, 8], valid)
+    return Trajectory(t, data[:, 1:4], data[:, 4:8], data[:, 8], valid, tuple(notes))
 
 
 def read_centerline_csv(path: str | os.PathLike) -> Centerline:

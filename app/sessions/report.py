@@ -258,12 +258,19 @@ def _pair_by_condition(figures: Sequence[SessionFigures]):
     conditions = sorted({f.condition for f in figures})
     if len(conditions) != 2:
         return None
-    key = {c: {(f.case_id, f.seed): f for f in figures if f.condition == c} for c in conditions}
+    key: dict[str, dict[tuple, SessionFigures]] = {c: {} for c in conditions}
+    repeats: list[str] = []
+    for f in sorted(figures, key=lambda f: f.created):  # the latest of repeats is paired
+        seen = key[f.condition].get((f.case_id, f.seed))
+        if seen is not None:
+            repeats.append(f"{f.condition}: {seen.session_id} repeated by {f.session_id} (case "
+                           f"{f.case_id}, seed {f.seed}); the later one is paired")
+        key[f.condition][(f.case_id, f.seed)] = f
     common = sorted(set(key[conditions[0]]) & set(key[conditions[1]]), key=str)
     if not common:
         return None
     return (conditions[0], conditions[1], [key[conditions[0]][k] for k in common],
-            [key[conditions[1]][k] for k in common])
+            [key[conditions[1]][k] for k in common], repeats)
 
 
 def build_report(folders: Sequence[str | os.PathLike], *, reference: AirwayTree | None = None,
@@ -295,10 +302,11 @@ def build_report(folders: Sequence[str | os.PathLike], *, reference: AirwayTree 
     else:
         found = _pair_by_condition(figures)
         if found is not None:
-            ca, cb, fa, fb = found
+            ca, cb, fa, fb, repeats = found
             paired = (ca, cb, _paired(fa, fb))
             notes.append(f"{ca} vs {cb}: {len(fa)} pairs of sessions with the same case and "
                          "seed")
+            notes.extend(repeats)
     if reference is None:
         notes.append("path traversal error left out: no reference centerline was given")
     elif any(f.path_error is None for f in figures):

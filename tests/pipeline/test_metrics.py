@@ -9,6 +9,7 @@ from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resa
 from app.pipeline.metrics import (
     branches_detected,
     centerline_distance_mm,
+    compare_paired,
     leakage,
     name_accuracy,
     tree_length_detected,
@@ -121,3 +122,19 @@ def test_surface_offset_is_signed_and_split_by_generation(tree):
     assert by_gen[0].p10_mm <= by_gen[0].median_mm <= by_gen[0].p90_mm
     with pytest.raises(ValueError, match="no vertices"):
         surface_offset_mm(np.zeros((0, 3)), capsule_sdf, tree)
+
+
+def test_compare_paired_against_a_hand_computed_example_and_drops_failed_pairs():
+    a, b = np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.0, 1.5, 1.0, 1.0])
+    r = compare_paired(a, b)  # differences 1, 0.5, 2, 3: mean 1.625, SD 1.1087
+    assert (r.n, r.n_dropped) == (4, 0)
+    assert r.mean_difference == pytest.approx(1.625)
+    assert r.sd_difference == pytest.approx(np.sqrt(3.6875 / 3))
+    # t = 1.625 / (SD / 2) = 2.9313 with 3 degrees of freedom: p = 0.0609 (two-sided)
+    assert r.t_test_p == pytest.approx(0.0609, abs=5e-4)
+    assert r.wilcoxon_p == pytest.approx(0.125)  # all 4 positive: 2 / 2**4
+    with_failed = compare_paired(np.append(a, np.nan), np.append(b, 2.0))
+    assert (with_failed.n, with_failed.n_dropped) == (4, 1)
+    assert with_failed.t_test_p == pytest.approx(r.t_test_p)
+    none = compare_paired(np.array([np.nan]), np.array([1.0]))
+    assert none.n == 0 and np.isnan(none.mean_a) and np.isnan(none.t_test_p)

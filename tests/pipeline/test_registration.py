@@ -311,3 +311,53 @@ def test_batched_kabsch_recovers_known_rigid_transforms():
     # a reflection is never returned: mirrored points give a proper rotation
     t = kabsch_batch(src[:1], src[:1] * [-1.0, 1.0, 1.0])[0]
     assert np.linalg.det(t[:3, :3]) > 0
+
+
+def _angle_deg(ct_T_em, em_T_ct) -> float:
+    err = ct_T_em @ em_T_ct
+    return float(np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_recording_begun_before_the_trachea_is_still_registered(tree, seed):
+    # 20 mm recorded in the mouth / tube, 40 degrees off the trachea, before entering it: the
+    # trachea starts are misled (the head's direction is wrong), the axis starts are not
+    trachea = tree.by_name("Trachea").points
+    axis = (trachea[-1] - trachea[0]) / np.linalg.norm(trachea[-1] - trachea[0])
+    side = np.cross(axis, [1.0, 0, 0])
+    bent = Rotation.from_rotvec(np.radians(40) * side / np.linalg.norm(side)).as_matrix() @ axis
+    pre = trachea[0] - np.linspace(20.0, 0.5, 40)[:, None] * bent
+    survey, z = _tool_axis_survey(tree)
+    path = np.concatenate([pre, trachea[:20], survey])
+    tool_z = np.concatenate([np.tile(bent, (len(pre), 1)), tree.by_name("Trachea").tangents[:20],
+                             z])
+    rng = np.random.default_rng(seed)
+    em_T_ct = _random_pose(rng)
+    c, t, ids = _centerline(tree)
+    res = da_icp(_place(path, em_T_ct, rng), c, t, trajectory_directions=tool_z @ em_T_ct[:3, :3].T,
+                 centerline_branch_ids=ids, trachea_ct=trachea)
+    assert _angle_deg(res.ct_T_em, em_T_ct) < 1.0 and res.confidence == "high"
+
+
+def test_a_glitch_sample_far_away_is_dropped_not_a_crash(tree):
+    rng = np.random.default_rng(3)
+    em_T_ct = _random_pose(rng)
+    traj = _place(_survey(tree), em_T_ct, rng)
+    traj[100] = [1e200, 0.0, 0.0]  # finite, but its square overflows
+    res = da_icp(traj, tree.all_points(), trachea_ct=tree.by_name("Trachea").points)
+    assert res.quality.n_dropped == 1 and _angle_deg(res.ct_T_em, em_T_ct) < 1.0
+
+
+def test_a_head_that_comes_back_where_it_began_is_registered(tree):
+    # the scope goes 15 mm in and straight back out first: the head has no direction
+    trachea, tangents = tree.by_name("Trachea").points, tree.by_name("Trachea").tangents
+    rng = np.random.default_rng(5)
+    em_T_ct = _random_pose(rng)
+    survey, z = _tool_axis_survey(tree)
+    path = np.concatenate([trachea[:30], trachea[:30][::-1], survey])
+    tool_z = np.concatenate([tangents[:30], tangents[:30][::-1], z])
+    c, t, ids = _centerline(tree)
+    res = da_icp(_place(path, em_T_ct, rng), c, t,  # was: "axis must be a non-zero" refusal
+                 trajectory_directions=tool_z @ em_T_ct[:3, :3].T, centerline_branch_ids=ids,
+                 trachea_ct=trachea)
+    assert _angle_deg(res.ct_T_em, em_T_ct) < 1.0 and res.confidence == "high"

@@ -49,7 +49,7 @@ def test_trajectory_without_optional_columns(tmp_path):
     ("", "empty file"),
     ("t,x,y,z,qw,qx,qy\n0,1,2,3,1,0,0\n", "missing column.*qz"),
     (f"{HEADER}\n0,1,2,three,1,0,0,0\n", "line 2, column z: 'three' is not a number"),
-    (f"{HEADER}\n0,1,2,3,1,0,0,0\n1,1,2\n", "line 3: 3 cells"),
+    (f"{HEADER}\n0,1,2,3,1,0,0,0\n1,1,2\n2,1,2,3,1,0,0,0\n", "line 3: 3 cells"),
     (f"{HEADER}\n1,1,2,3,1,0,0,0\n0.5,1,2,3,1,0,0,0\n", "line 3: time goes backwards"),
     (f"{HEADER}\n,1,2,3,1,0,0,0\n", "line 2: every sample needs a time"),
 ])
@@ -58,6 +58,15 @@ def test_bad_trajectory_files_name_the_problem(tmp_path, text, message):
     p.write_text(text)
     with pytest.raises(RegistrationError, match=message):
         read_trajectory_csv(p)
+
+
+def test_a_cut_short_last_row_is_dropped_with_a_note_and_a_bom_is_read(tmp_path):
+    p = tmp_path / "traj.csv"
+    text = f"\ufeff{HEADER}\n0,1,2,3,1,0,0,0\n0.05,1,2,3,1,0,0,0\n0.1,1,2"  # Excel's BOM
+    p.write_text(text, encoding="utf-8")
+    traj = read_trajectory_csv(p)
+    assert traj.t_s.tolist() == [0.0, 0.05]
+    assert traj.notes == ("dropped the last row (3 of 8 cells: file cut short)",)
 
 
 def test_missing_file():
@@ -78,7 +87,11 @@ def test_centerline_reading_normalises_and_finds_the_trachea(tmp_path):
     c = read_centerline_csv(p)
     np.testing.assert_allclose(c.directions, np.tile([0, 0, -1.0], (20, 1)))
     assert c.trachea().shape == (12, 3)
+    assert c.trachea()[0, 2] == 0.0  # from the top down
     assert c.branch_ids.tolist().count(1) == 8
+    lines = _centerline_text().splitlines()
+    p.write_text("\n".join([lines[0], *lines[12:0:-1], *lines[13:]]) + "\n")  # carina up
+    np.testing.assert_allclose(read_centerline_csv(p).trachea()[:, 2], -np.arange(12.0))
 
 
 @pytest.mark.parametrize(("edit", "message"), [

@@ -131,6 +131,16 @@ def test_report_pairs_the_two_conditions_by_case_and_seed(tmp_path):
     assert n == 6 and mean == pytest.approx(9.5 / 6)
 
 
+def test_a_repeated_case_and_seed_pairs_the_later_session_with_a_note(tmp_path):
+    folders = _pairs(tmp_path)
+    folders.append(make_session(tmp_path / "a0-again", model="amapt", seed=0, rms=3.0,
+                                offset_mm=1.0))  # recorded after a0: it is the one paired
+    rep = build_report(folders, reference=straight_tree())
+    rms = rep.paired[2]["rms_mm"]
+    assert rms.n == 3 and rms.mean_difference == pytest.approx((1.0 - 0.5 - 2.0) / 3)
+    assert any("a0 repeated by a0-again" in n for n in rep.notes)
+
+
 def test_report_with_explicit_groups(tmp_path):
     folders = _pairs(tmp_path)
     figs = [session_figures(f) for f in folders]
