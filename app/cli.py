@@ -44,7 +44,6 @@ def _add_phantom_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_phantom(args: argparse.Namespace) -> int:
-    from PIL import Image
 
     from app.pipeline.phantom import build_phantom, write_phantom
     from app.pipeline.preview import coronal_preview
@@ -58,9 +57,22 @@ def cmd_phantom(args: argparse.Namespace) -> int:
           f"{phantom.ct.shape[1]}) and {out}/truth (tree: {len(tree)} branches, generations "
           f"0-{tree.max_generation})")
     if args.preview:
-        Image.fromarray(coronal_preview(phantom.ct, tree)).save(args.preview)
+        _save_png(args.preview, coronal_preview(phantom.ct, tree))
         print(f"wrote {args.preview}")
     return 0
+
+
+def _save_png(path: Path, image) -> None:
+    """Write an RGB uint8 array as a PNG atomically (temporary file, then rename)."""
+    import io
+
+    from PIL import Image
+
+    from app.pipeline.atomic import write_bytes_atomic
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -117,7 +129,6 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     import numpy as np
-    from PIL import Image
 
     from app.devices.base import RobotCommand
     from app.devices.sim.world import SimConfig, SimWorld, anatomy_from_phantom
@@ -138,7 +149,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                                                                        anatomy.tree))
     virtual = renderer.render(ct_T_cam).rgb
     gap = np.full((virtual.shape[0], 8, 3), 255, dtype=np.uint8)
-    Image.fromarray(np.concatenate([virtual, gap, frame.image], axis=1)).save(args.png)
+    _save_png(args.png, np.concatenate([virtual, gap, frame.image], axis=1))
     print(f"wrote {args.png}: virtual bronchoscopy (left) and simulated camera (right) at "
           f"{world.t_s:.1f} s, {dev.robot.state().insertion_mm:.0f} mm inserted")
     return 0
