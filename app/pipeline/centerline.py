@@ -50,6 +50,8 @@ class CenterlineConfig:
     internal_merge_factor: float = 1.0
     smoothing_sigma_mm: float = 1.5
     point_step_mm: float = 0.5
+    #: the root is the highest skeleton end at least this fraction of the widest radius wide
+    root_radius_fraction: float = 0.5
 
 
 def _resample_isotropic(mask: NDArray[np.bool_], ct_T_ijk: NDArray, step_mm: float
@@ -223,9 +225,11 @@ def extract_centerline_tree(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *,
     comp = max(nx.connected_components(g), key=len)
     g = g.subgraph(comp)
     ends = [n for n in g.nodes if g.degree[n] <= 1] or list(g.nodes)
-    up = m[:3, :3] @ np.ones(3)  # unused guard against a degenerate matrix
-    del up
-    root = max(ends, key=lambda n: coords_mm[n, 2])
+    # the root is the highest end of trachea calibre: where the field of view cuts the
+    # trachea, its thinned end lies a radius below the cut, and an apical bronchus can end
+    # higher; it is thin, the trachea is not
+    wide = cfg.root_radius_fraction * float(np.max(radius[list(g.nodes)]))
+    root = max([n for n in ends if radius[n] >= wide] or ends, key=lambda n: coords_mm[n, 2])
     report(0.65, "building the branch graph")
     pred = nx.dijkstra_predecessor_and_distance(g, root)[0]
     children_of: dict[int, list[int]] = {}

@@ -97,6 +97,10 @@ class SegmentationConfig:
         An explosion: the volume grows by more than this factor in one step.
     max_volume_mm3 : float
         An explosion: the volume exceeds this (a real airway lumen is well under 300 cm³).
+    first_max_mm3 : float
+        An explosion at the first threshold (where no growth ratio can be judged): more than
+        this, at -980 HU only the central airways' core (well under 100 cm³); a larger piece
+        is air outside the body or emphysematous lung joined to the airways.
     central_max_hu : float
         The central stage hands over to the distal stage above this threshold, where the lung
         parenchyma of a noisy scan may start to leak in.
@@ -144,6 +148,7 @@ class SegmentationConfig:
     step_hu: float = 10.0
     max_growth_ratio: float = 1.5
     max_volume_mm3: float = 500_000.0
+    first_max_mm3: float = 150_000.0
     central_max_hu: float = -950.0
     tube_radius_mm: float = 1.5
     tube_contrast_hu: float = 200.0
@@ -522,7 +527,8 @@ def _grow_with_leak_control(g: NDArray, seed_mask: NDArray[np.bool_], spacing_mm
         report(0.3 + 0.3 * k / n_steps, f"central airways at {t:.0f} HU")
         m = _component(g < t, seed_mask)
         vol = float(m.sum()) * voxel_mm3
-        if vol > cfg.max_volume_mm3 or (prev_vol > 0 and vol > cfg.max_growth_ratio * prev_vol):
+        if vol > cfg.max_volume_mm3 or (prev_vol > 0 and vol > cfg.max_growth_ratio * prev_vol) \
+                or (prev_vol == 0 and vol > cfg.first_max_mm3):
             notes.append(f"central airways: explosion at {t:.0f} HU ({prev_vol / 1e3:.1f} -> "
                          f"{vol / 1e3:.1f} cm³); kept {best_t:.0f} HU")
             break
@@ -530,6 +536,12 @@ def _grow_with_leak_control(g: NDArray, seed_mask: NDArray[np.bool_], spacing_mm
     else:
         notes.append(f"central airways: no explosion up to {cfg.stop_hu:g} HU")
         return best_t, accepted
+    if prev_vol == 0:  # the very first threshold already leaked: nothing to keep
+        raise SegmentationError(
+            f"the airway air joins a large air space already at {ts[0]:.0f} HU "
+            f"({vol / 1e3:.0f} cm³): air outside the body (a tracheostomy, a tube, the mouth or "
+            "nose in the field of view) or lung of very low density (emphysema) touching the "
+            "airways; give a lower threshold if the airways are darker than that lung")
     frozen = np.zeros(g.shape, dtype=bool)
     freeze = _ball(spacing_mm, cfg.freeze_mm)
 

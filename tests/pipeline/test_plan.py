@@ -52,6 +52,23 @@ def test_plan_contents(phantom, plan):
     assert plan.notes[0] == LOADER_NOTE  # the loader's notes reach the plan's (page, CLI)
 
 
+def test_a_field_of_view_that_cuts_the_trachea_short_keeps_it_the_root(phantom, plan):
+    # the CT's top 20 mm above the carina: the trachea's thinned end lies below apical
+    # bronchi's ends, which must not become the root
+    carina = plan.tree[0].points[-1]
+    ct = phantom.ct
+    z = (ct.ct_T_ijk @ np.stack([np.zeros(ct.shape[2]), np.zeros(ct.shape[2]),
+                                 np.arange(ct.shape[2]), np.ones(ct.shape[2])]))[2]
+    keep = np.flatnonzero(z <= carina[2] + 20.0)
+    m = ct.ct_T_ijk.copy()
+    m[:3, 3] += m[:3, 2] * keep.min()
+    cut = CTVolume(np.ascontiguousarray(np.asarray(ct.hu)[:, :, keep.min():keep.max() + 1]), m,
+                   ct.info)
+    short = make_plan(cut)
+    assert np.linalg.norm(short.tree[0].points[-1] - carina) < 3.0
+    assert short.tree.by_name("Trachea").id == 0 and {"RMB", "LMB"} <= set(short.tree.names)
+
+
 def test_save_and_load_round_trip(plan, tmp_path):
     out = save_plan(plan, tmp_path / "plan")
     back = load_plan(out)

@@ -148,6 +148,20 @@ def test_no_air_raises_a_clear_error():
         segment_airways(_uniform_ct(40.0))
 
 
+def test_airways_joined_to_air_outside_the_body_are_refused_with_the_cause(phantom):
+    # a tracheostomy: a 4 mm channel of air from the trachea to the air in front of the chest
+    ct = phantom.ct
+    ijk = np.round(ct.ct_to_ijk(_midpoint(phantom.tree, "Trachea"))[0]).astype(int)
+    hu = np.array(ct.hu)
+    r = np.maximum(np.round(4.0 / ct.spacing_mm).astype(int), 1)
+    i, k = slice(ijk[0] - r[0], ijk[0] + r[0] + 1), slice(ijk[2] - r[2], ijk[2] + r[2] + 1)
+    anterior_is_low_j = ct.ct_T_ijk[1, 1] > 0  # LPS: anterior is -y
+    j = slice(0, ijk[1] + 1) if anterior_is_low_j else slice(ijk[1], None)
+    hu[i, j, k] = -1000
+    with pytest.raises(SegmentationError, match="air outside the body"):
+        segment_airways(CTVolume(hu, ct.ct_T_ijk, ct.info))
+
+
 def test_oblique_volume_is_refused():
     c, s = np.cos(np.radians(50)), np.sin(np.radians(50))
     rot = np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
