@@ -512,7 +512,9 @@ def cmd_traverse(args: argparse.Namespace) -> int:
             print(f"  {st.elapsed_s:6.1f} s  {st.state:8s} {st.mode:9s} -> {st.target_name:8s} "
                   f"landmarks {len(st.landmarks_reached)}", file=sys.stderr)
 
-    res = run_survey(plan, args.out, cfg, case_id=args.case or plan.ct_info.patient_id or "sim",
+    from app.ct_source import case_id_of
+
+    res = run_survey(plan, args.out, cfg, case_id=args.case or case_id_of(plan.ct_info),
                      plan_id=str(args.plan), progress=progress)
     if (res.folder.parent / "sessions.db").is_file():  # a workstation's sessions root
         from app.sessions import SessionIndex

@@ -9,6 +9,7 @@ and ``..`` resolved first), so a client cannot read anything else on the server.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ __all__ = [
     "AllowedRoots",
     "BrowseEntry",
     "SeriesChoice",
+    "case_id_of",
     "describe_series",
     "list_series",
 ]
@@ -84,8 +86,10 @@ class AllowedRoots:
 
     def browse(self, path: str | os.PathLike | None = None) -> list[BrowseEntry]:
         """The folders and CT files in ``path`` (the roots themselves when None)."""
-        if path is None:
-            return [BrowseEntry(r.name or str(r), str(r), True) for r in self.roots]
+        if path is None:  # each root by its name, or its full path where names repeat
+            names = [r.name or str(r) for r in self.roots]
+            return [BrowseEntry(n if names.count(n) == 1 else str(r), str(r), True)
+                    for n, r in zip(names, self.roots, strict=True)]
         folder = self.resolve(path)
         if not folder.is_dir():
             raise WorkflowError(f"{path} is not a folder", "pick a folder to list")
@@ -145,6 +149,15 @@ def list_series(folder: str | os.PathLike) -> list[SeriesChoice]:
                         str(ds[0].get("SeriesDescription", "")), len(ds))
            for uid, ds in groups.items()]
     return sorted(out, key=lambda s: (s.modality != "CT", -s.n_slices, s.series_uid))
+
+
+def case_id_of(info: SeriesInfo, label: str = "") -> str:
+    """A case id for session folders and the Review tab that names no one: ``ct-`` and 8 hex
+    digits of the SHA-256 of the series' SeriesInstanceUID (the same for every load of that
+    series), else of its source path, else of ``label``. File names and patient ids often hold
+    the patient's name; this never does."""
+    key = info.series_instance_uid or info.source_path or label or "ct"
+    return "ct-" + hashlib.sha256(key.encode("utf-8")).hexdigest()[:8]
 
 
 def describe_series(info: SeriesInfo, shape: tuple[int, int, int], spacing_mm: Sequence[float],

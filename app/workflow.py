@@ -40,7 +40,14 @@ from numpy.typing import NDArray
 
 from app import __version__
 from app._workflow_state import ControlOwnership, Step, StepStatus, StepView, WorkflowError
-from app.ct_source import AllowedRoots, BrowseEntry, SeriesChoice, describe_series, list_series
+from app.ct_source import (
+    AllowedRoots,
+    BrowseEntry,
+    SeriesChoice,
+    case_id_of,
+    describe_series,
+    list_series,
+)
 from app.pipeline.perception import describe_perceiver
 from app.pipeline.transforms import transform_points
 from app.sessions import SessionIndex, SessionMeta, SessionRecorder, new_session_folder
@@ -183,6 +190,7 @@ class Workflow:
         self.sessions_root = Path(sessions_root)
         self.backend: Backend = backend or SimBackend()
         self.case_id = case_id
+        self._case_id_given = case_id is not None  # else each CT loaded names its own case
         self.sim_seed = int(sim_seed)
         self.control = ControlOwnership()
         self._lock = threading.RLock()
@@ -302,11 +310,16 @@ class Workflow:
             time.sleep(0.02)
         return True
 
-    def cancel(self, client: Client) -> None:
-        """Cancel the running background step (planning stops at its next progress report)."""
+    def cancel(self, client: Client, step: Step | None = None) -> None:
+        """Cancel the running background step, or only ``step`` when given (planning stops at
+        its next progress report): a Cancel button of one step never cancels another's."""
         self.control.check(client)
-        if self._busy is None:
+        busy = self._busy
+        if busy is None:
             raise WorkflowError("nothing is running", "")
+        if step is not None and busy is not step:
+            raise WorkflowError(f"{step.value} is not running ({busy.value} is)",
+                                f"wait for {busy.value}, or cancel it in its own step")
         self._cancel.set()
 
     # ------------------------------------------------------------------ control
@@ -383,9 +396,11 @@ class Workflow:
         with self._lock:
             self._ct = ct
             self._plan = None
-            if self.case_id is None:
-                self.case_id = Path(label).stem.split(".")[0] or "case"
-        return f"loaded {label}: {ct.shape[0]} x {ct.shape[1]} x {ct.shape[2]} voxels"
+            if not self._case_id_given:
+                self.case_id = case_id_of(ct.info, label)
+        # no file name: it often holds the patient's name, and the page may be de-identified
+        return (f"loaded the CT (case {self.case_id}): {ct.shape[0]} x {ct.shape[1]} x "
+                f"{ct.shape[2]} voxels")
 
     def ct_description(self, *, deidentify: bool) -> dict[str, str] | None:
         ct = self._ct
@@ -1008,8 +1023,14 @@ class Workflow:
     def revision(self) -> int:
         return self._revision
 
-    def close(self) -> None:
-        """Shut down: stop a running drive (recording aborted) and close the devices."""
+    def close(self, *, wait_s: float = 30.0) -> None:
+        """Shut down: cancel a running background step (waiting up to ``wait_s`` for it to
+        clean up, e.g. a training run's partial output), stop a running drive (recording
+        aborted) and close the devices."""
+        if self._busy is not None:
+            self._cancel.set()
+            if not self.wait_idle(wait_s):
+                logger.warning("%s still running at shutdown", self._busy)
         ap = self._autopilot
         if ap is not None and self._status(Step.DRIVE) is StepStatus.RUNNING:
             ap.emergency_stop("workstation shut down")  # the robot first

@@ -9,6 +9,7 @@ protocol.
 
 from __future__ import annotations
 
+import functools
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -189,17 +190,17 @@ class SimBackend:
         if cfg.init_weights is not None:
             return cfg.init_weights
         from app.pipeline.amapt.dataset import MAX_AIRWAYS
-        from app.pipeline.amapt.model import AmaptConfig, ModelFileError, read_model_config
+        from app.pipeline.amapt.model import AmaptConfig, ModelFileError
 
         wanted = AmaptConfig(backbone="resnet18", max_airways=MAX_AIRWAYS,
                              d_model=cfg.d_model, image_size=(cfg.image_px, cfg.image_px),
                              head_hidden=cfg.head_hidden)
-        if not self.weights.is_file():
-            return None
         try:
-            return str(self.weights) if read_model_config(self.weights) == wanted else None
-        except (OSError, ModelFileError):
+            st = self.weights.stat()
+            config = _model_config(str(self.weights), st.st_mtime_ns, st.st_size)
+        except (OSError, ModelFileError):  # absent or unreadable: random weights
             return None
+        return str(self.weights) if config == wanted else None
 
     def model_choices(self) -> tuple[str, ...]:
         shipped = ("amapt",) if self.weights.is_file() else ()
@@ -330,3 +331,12 @@ class SimBackend:
         from app.survey import register_samples
 
         return register_samples(list(samples), plan)
+
+
+@functools.lru_cache(maxsize=8)
+def _model_config(path: str, mtime_ns: int, size: int) -> Any:
+    """The config stored in a weights file, read once per version of the file (the page asks
+    on every refresh; reading 24 MB each time would stall it)."""
+    from app.pipeline.amapt.model import read_model_config
+
+    return read_model_config(path)

@@ -146,11 +146,33 @@ def test_real_planning_reports_progress_and_can_be_cancelled(tmp_path, phantom_d
     assert v.status is StepStatus.DONE and v.progress == 1.0
     assert len(seen) >= 3 and wf.route.ids[0] == 0
     wf.start_plan(OP)
-    wf.cancel(OP)
+    with pytest.raises(WorkflowError, match="is not running"):  # another step's Cancel
+        wf.cancel(OP, Step.MODEL)
+    wf.cancel(OP, Step.PLAN)
     v = _wait(wf, Step.PLAN, StepStatus.IDLE, StepStatus.DONE)
     assert v.status is StepStatus.IDLE and "cancelled" in v.message
     with pytest.raises(WorkflowError, match="Plan is not done"):
         wf.start_model(OP)
+    wf.start_plan(OP)
+    wf.close()  # shutting down cancels the planning and waits for it
+    assert wf.snapshot().busy is None and wf.snapshot().step(Step.PLAN).status is StepStatus.IDLE
+
+
+def test_each_ct_loaded_names_its_case_without_the_file_name(tmp_path, phantom_dir):
+    from app.ct_source import case_id_of
+    from app.pipeline.volume import SeriesInfo, load_ct
+
+    wf = Workflow(ct_roots=[phantom_dir], sessions_root=tmp_path / "sessions",
+                  backend=ScriptedBackend())  # no case id given: each CT names its own
+    wf.client_joined(OP)
+    wf.request_control(OP)
+    wf.load_ct_path(OP, str(phantom_dir / "dicom"))
+    v = _wait(wf, Step.LOAD_CT, StepStatus.DONE, StepStatus.FAILED)
+    info = load_ct(phantom_dir / "dicom").info
+    assert wf.case_id == case_id_of(info) and wf.case_id.startswith("ct-")
+    assert "dicom" not in v.message and wf.case_id in v.message
+    other = SeriesInfo(source_path="b", source_format="nrrd", series_instance_uid="1.2.4")
+    assert case_id_of(other) != wf.case_id  # another CT, another case
 
 
 def _slow_oracle(backend, monkeypatch, seen: list, delay_s: float) -> None:
@@ -569,7 +591,7 @@ def test_uploads_good_and_bad(tmp_path, phantom_dir):
     dicom = sorted((phantom_dir / "dicom").rglob("*"))
     good = _zip_bytes({f"series/{p.name}": p.read_bytes() for p in dicom if p.is_file()})
     wf.load_ct_upload(OP, "phantom.zip", good)
-    assert _wait(wf, Step.LOAD_CT, StepStatus.DONE).message.startswith("loaded phantom.zip")
+    assert _wait(wf, Step.LOAD_CT, StepStatus.DONE).message.startswith("loaded the CT (case ")
     shown = wf.snapshot(deidentify=True).ct
     assert shown["Patient"] == shown["Patient ID"] == "(hidden)"
     assert wf.snapshot().ct["Patient ID"] != "(hidden)"

@@ -21,6 +21,7 @@ import numpy as np
 import viser
 
 from app.devices.base import RobotCommand
+from app.pipeline.volume import CTLoadError
 from app.workflow import (
     DriveView,
     Step,
@@ -160,10 +161,17 @@ class ProcedurePanel:
         entries = self.workflow.browse(path)
         self.folder = path
         self.entries.options = tuple(e.name + ("/" if e.is_dir else "") for e in entries) or ("-",)
-        series = self.workflow.series_in(path) if path else []
+        where = path or "the allowed folders"
+        self._series = {}
+        self.series.options = ("-",)
+        self.browse_md.content = f"Browsing **{where}**"  # before the headers are read
+        try:
+            series = self.workflow.series_in(path) if path else []
+        except (CTLoadError, OSError) as e:  # a damaged file below: the folder still browses
+            self.browse_md.content = f"Browsing **{where}**; its series cannot be listed: {e}"
+            return
         self._series = {s.label: s.series_uid for s in series}
         self.series.options = tuple(self._series) or ("-",)
-        where = path or "the allowed folders"
         found = f"; {len(series)} DICOM series here" if series else ""
         self.browse_md.content = f"Browsing **{where}**{found}"
 
@@ -178,7 +186,7 @@ class ProcedurePanel:
             self.seed = gui.add_text("Seed point x y z (mm, optional)", initial_value="")
             self.threshold = gui.add_text("Threshold HU (optional)", initial_value="")
             self._button(gui, "Plan", self._start_plan)
-            self._button(gui, "Cancel planning", lambda c: self.workflow.cancel(c))
+            self._button(gui, "Cancel planning", lambda c: self.workflow.cancel(c, Step.PLAN))
             self.plan_md = gui.add_markdown("")
 
     def _start_plan(self, client: Any) -> None:
@@ -193,11 +201,13 @@ class ProcedurePanel:
         choices = self.workflow.backend.model_choices()
         with self._step_folder(gui, Step.MODEL):
             self.model = gui.add_dropdown("Perception", choices, initial_value=choices[0])
+            self.model.on_update(lambda _: self._force())  # its note follows the choice
             self.train_minutes = gui.add_number("Training minutes", initial_value=20.0,
                                                 min=1.0, max=600.0, step=1.0,
                                                 hint="only for " + TRAIN_KIND)
             self._button(gui, "Prepare model", self._start_model)
-            self._button(gui, "Cancel training", lambda c: self.workflow.cancel(c))
+            self._button(gui, "Cancel training",
+                         lambda c: self.workflow.cancel(c, Step.MODEL))
             self.model_md = gui.add_markdown("")
 
     def _start_model(self, client) -> None:

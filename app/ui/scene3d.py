@@ -31,7 +31,7 @@ class SceneView:
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
         self._origin_ct = np.zeros(3)
-        self._plan_id: int | None = None
+        self._plan: object = None  # the plan drawn (held, so that its identity stays unique)
         self._lock = threading.Lock()
         self._n_traj = -1
         self._reg_key: object = None
@@ -49,12 +49,18 @@ class SceneView:
 
     # ------------------------------------------------------------------ the plan
     def show_plan(self, plan, route) -> None:
-        """Mesh (opaque, decimated), centerline by generation, names, route, landmarks."""
+        """Mesh (opaque, decimated), centerline by generation, names, route, landmarks; None
+        removes them (a new CT loaded, a plan redone or failed), and the trajectories too."""
         with self._lock:
-            if self._plan_id == id(plan):
+            if self._plan is plan:
                 return
-            self._plan_id = id(plan)
+            self._plan = plan
             scene = self.server.scene
+            for name in ("/airway", "/route", "/landmarks", "/em", "/icp"):
+                scene.remove_by_name(name)  # the previous patient's, or the previous plan's
+            self._n_traj, self._reg_key = -1, None
+            if plan is None:
+                return
             tree = plan.tree
             self._origin_ct = tree[0].points[-1].copy()  # the carina
             mesh = plan.display_mesh
@@ -109,10 +115,13 @@ class SceneView:
         """The EM trajectory: raw (orange, tracker frame) or registered into the CT (green)."""
         n = len(points_em)
         key = (n, None if ct_T_em is None else float(np.asarray(ct_T_em).sum()))
-        if key == (self._n_traj, self._reg_key) or n == 0:
+        if key == (self._n_traj, self._reg_key):
             return
         self._n_traj, self._reg_key = key
         scene = self.server.scene
+        if n == 0:  # a new drive, or none yet: no old trajectory stays on screen
+            scene.remove_by_name("/em")
+            return
         if ct_T_em is None:
             pts, colour, name, other = points_em, (255, 140, 0), "/em/raw", "/em/registered"
         else:

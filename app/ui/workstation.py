@@ -90,6 +90,16 @@ def _plot(gui, title: str, x_label: str, y_label: str, colour: str) -> viser.Gui
                          title=title, aspect=2.0)
 
 
+#: What the 3D view's colours mean, in particular which trajectories are not in the CT frame.
+LEGEND_3D = (
+    "**3D view**: the planned airway (centerline by generation), the route (green line), the "
+    "targets (blue). EM trajectory: *orange* as recorded, in the tracker's own frame: where it "
+    "lies against the airway means nothing before registration; *green* once registered, "
+    "mapped into the CT; "
+    "DA-ICP points green (0 mm) to red (5 mm or more). *Purple*: a replayed session from the "
+    "Review tab, as recorded (tracker frame), shown to every browser."
+)
+
 class WorkstationApp:
     """See the module docstring.
 
@@ -122,6 +132,9 @@ class WorkstationApp:
         self._last_frame_key: object = None
         self._composite = side_by_side(NO_VIDEO, NOT_REGISTERED)
         self._composite_id = 0
+        # this frame's pictures per (overlay, attention) choice: each client gets its own
+        self._composites: dict[tuple[bool, bool], tuple[np.ndarray, int]] = {}
+        self._virtual: np.ndarray | None = None
         self._shown_registration: object = None
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -149,6 +162,7 @@ class WorkstationApp:
             fps_md = gui.add_markdown("")
             slices = gui.add_checkbox("CT slices at the tip (3D view)", initial_value=True)
             slices_md = gui.add_markdown("")
+            gui.add_markdown(LEGEND_3D)
             error_plot = _plot(gui, "Traversal error over time (simulation truth)",
                                "time (s)", "true tip to centerline (mm)", "#D55E00")
             residual_plot = _plot(gui, "Registration residuals per point", "point",
@@ -202,8 +216,8 @@ class WorkstationApp:
             clients = list(self._clients.values())
         for c in clients:
             c.procedure.refresh(snap)
-        if wf.plan is not None and snap.step(Step.PLAN).status is StepStatus.DONE:
-            self.scene.show_plan(wf.plan, wf.route)
+        plan = wf.plan if snap.step(Step.PLAN).status is StepStatus.DONE else None
+        self.scene.show_plan(plan, wf.route if plan is not None else None)  # None clears it
         ct_T_em = wf.ct_T_em
         if tick % int(self.rate_hz) == 0:  # the 3D trajectory once a second (browser load)
             self.scene.show_trajectory(wf.trajectory_em(), ct_T_em)
@@ -218,12 +232,12 @@ class WorkstationApp:
         streaming = [c for c in clients if c.stream.value]
         if not streaming:
             return
-        image = self._compose(snap, ct_T_em, any(c.overlay.value for c in streaming),
-                              any(c.attention.value for c in streaming))
         pushed = False
         for c in streaming:
-            if c.shown != self._composite_id:
-                c.live.image, c.shown, pushed = image, self._composite_id, True
+            image, image_id = self._compose(snap, ct_T_em, bool(c.overlay.value),
+                                            bool(c.attention.value))
+            if c.shown != image_id:
+                c.live.image, c.shown, pushed = image, image_id, True
             if tick % 10 == 0:
                 c.fps_md.content = (f"Live views: {self.stats.fps():.1f} new frames/s "
                                     "(server side)")
@@ -254,16 +268,23 @@ class WorkstationApp:
                 r = np.asarray(reg.residuals_mm, dtype=np.float64)
                 c.residual_plot.data = (np.arange(len(r), dtype=np.float64), r)
 
-    def _compose(self, snap, ct_T_em, overlay: bool, attention: bool = False) -> np.ndarray:
-        """The side-by-side image for the newest frame (reused while no new frame came)."""
+    def _compose(self, snap, ct_T_em, overlay: bool, attention: bool = False
+                 ) -> tuple[np.ndarray, int]:
+        """The side-by-side image for the newest frame with a client's overlay and attention
+        choice, and its id (each picture made once per frame and choice; the virtual view once
+        per frame)."""
         st = self.workflow.live_status()
         frame = None if st is None else st.last_frame
         key = (None if frame is None else frame.index,
-               None if ct_T_em is None else float(ct_T_em.sum()), overlay, attention)
-        if key == self._last_frame_key:
-            return self._composite
+               None if ct_T_em is None else float(ct_T_em.sum()))
         t0 = time.perf_counter()
-        self._last_frame_key = key
+        if key != self._last_frame_key:
+            self._last_frame_key = key
+            self._composites = {}
+            self._virtual = self.workflow.render_virtual() if ct_T_em is not None else None
+        choice = (overlay, attention)
+        if choice in self._composites:
+            return self._composites[choice]
         if frame is None:
             live = NO_VIDEO
         else:
@@ -275,11 +296,12 @@ class WorkstationApp:
             route = self.workflow.route
             if overlay and pred is not None and route is not None:
                 live = with_predictions(live, pred, route.names, getattr(st, "target_id", None))
-        virtual = self.workflow.render_virtual() if ct_T_em is not None else None
+        virtual = self._virtual
         self._composite = side_by_side(live, NOT_REGISTERED if virtual is None else virtual)
         self._composite_id += 1
+        self._composites[choice] = (self._composite, self._composite_id)
         self.stats.compose_s.append(time.perf_counter() - t0)
-        return self._composite
+        return self._composites[choice]
 
     def stop(self) -> None:
         self._stop.set()

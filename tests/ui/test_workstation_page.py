@@ -113,7 +113,7 @@ def test_bad_upload_is_explained_on_the_page(page, app, tmp_path):
 
 def test_load_plan_model(page, app):
     click(page, app, "Load the demo phantom")
-    text(page, "loaded dicom")
+    text(page, "loaded the CT (case")
     text(page, "(hidden)")  # de-identified display by default
     click(page, app, "Plan")
     text(page, "branches (generations")
