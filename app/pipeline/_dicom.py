@@ -387,11 +387,13 @@ def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np
         )
     _check_tilt(order, pos, normal)
     _check_spacing(order, along)
-    k = np.arange(len(pos), dtype=np.float64)
     t = np.eye(4)
     t[:3, 0] = row * ps0[1]
     t[:3, 1] = col * ps0[0]
-    t[:3, 2] = np.polyfit(k, pos, 1)[0]  # least-squares step: robust to rounded positions
+    # the first and last slice's positions, exact for exact positions (a least-squares step
+    # would add rounding noise of 1e-16 that planning is not indifferent to); positions
+    # rounded to 0.1 mm still lie within the grid tolerance of this grid
+    t[:3, 2] = (pos[-1] - pos[0]) / (len(pos) - 1)
     t[:3, 3] = pos[0]
     return order, t
 
