@@ -29,6 +29,7 @@ from scipy import ndimage
 from skimage.morphology import skeletonize
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
+from app.pipeline.volume import voxel_spacing_mm
 
 __all__ = ["CenterlineConfig", "CenterlineError", "extract_centerline_tree"]
 
@@ -61,7 +62,7 @@ def _resample_isotropic(mask: NDArray[np.bool_], ct_T_ijk: NDArray, step_mm: flo
     lo = np.maximum(idx.min(axis=0) - 2, 0)
     hi = np.minimum(idx.max(axis=0) + 3, mask.shape)
     crop = mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-    spacing = np.linalg.norm(ct_T_ijk[:3, :3], axis=0)
+    spacing = voxel_spacing_mm(ct_T_ijk)
     factor = spacing / step_mm
     out_shape = np.maximum(np.round((np.array(crop.shape) - 1) * factor).astype(int) + 1, 1)
     coords = [np.arange(n) / f for n, f in zip(out_shape, factor, strict=True)]
@@ -208,7 +209,7 @@ def extract_centerline_tree(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *,
     if mask.ndim != 3 or not mask.any():
         raise CenterlineError("the airway mask is empty: nothing to extract a centerline from")
     m = np.asarray(ct_T_ijk, dtype=np.float64)
-    spacing = np.linalg.norm(m[:3, :3], axis=0)
+    spacing = voxel_spacing_mm(m)
     step = float(np.clip(spacing.min(), cfg.iso_spacing_min_mm, cfg.iso_spacing_max_mm))
     report(0.05, f"resampling the mask to {step:.2f} mm voxels")
     iso, iso_T_ijk = _resample_isotropic(mask, m, step)

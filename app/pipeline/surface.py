@@ -19,6 +19,8 @@ from numpy.typing import NDArray
 from scipy import sparse
 from skimage import measure
 
+from app.pipeline.volume import voxel_spacing_mm
+
 __all__ = ["decimate", "mesh_from_levelset", "mesh_from_mask", "smooth_surface"]
 
 #: Taubin's filter: a shrinking step of lambda, then an inflating step of mu (|mu| > lambda).
@@ -117,7 +119,7 @@ def mesh_from_mask(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *, smoothing_mm: 
     if mask.ndim != 3 or not mask.any():
         raise ValueError("the mask is empty: no surface to extract")
     m = np.asarray(ct_T_ijk, dtype=np.float64)
-    spacing = np.linalg.norm(m[:3, :3], axis=0)
+    spacing = voxel_spacing_mm(m)
     idx = np.argwhere(mask)
     pad = 3
     lo = idx.min(axis=0)

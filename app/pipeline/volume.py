@@ -13,7 +13,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["AIR_CHECK_HU", "CTLoadError", "CTVolume", "SeriesInfo", "check_air", "load_ct"]
+__all__ = [
+    "AIR_CHECK_HU",
+    "CTLoadError",
+    "CTVolume",
+    "SeriesInfo",
+    "check_air",
+    "load_ct",
+    "voxel_spacing_mm",
+]
 
 #: A chest CT in HU always has air (about -1000 HU) somewhere: a volume whose lowest voxel is
 #: above this is refused as not in Hounsfield units (a label map, a mask, wrong rescale).
@@ -101,8 +109,10 @@ class CTVolume:
 
     @property
     def spacing_mm(self) -> NDArray[np.float64]:
-        """(3,) voxel size in mm along i, j, k."""
-        return np.linalg.norm(self.ct_T_ijk[:3, :3], axis=0)
+        """(3,) voxel size in mm along i, j, k, rounded to 1e-9 mm: rounding noise in
+        ``ct_T_ijk`` (1e-16 from a loader's arithmetic) must not change what planning does
+        with it (a voxel count rounded at a half, say)."""
+        return voxel_spacing_mm(self.ct_T_ijk)
 
     @property
     def direction(self) -> NDArray[np.float64]:
@@ -127,6 +137,12 @@ class CTVolume:
         )
         pts = self.ijk_to_ct(corners)
         return pts.min(axis=0), pts.max(axis=0)
+
+
+def voxel_spacing_mm(ct_T_ijk: ArrayLike) -> NDArray[np.float64]:
+    """(3,) lengths of the columns of ``ct_T_ijk``'s 3x3 part (voxel size, mm), rounded to
+    1e-9 mm so that arithmetic noise in the matrix gives exactly the same spacing."""
+    return np.round(np.linalg.norm(np.asarray(ct_T_ijk, dtype=np.float64)[:3, :3], axis=0), 9)
 
 
 def check_air(path: object, hu: NDArray, hint: str) -> None:

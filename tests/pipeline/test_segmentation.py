@@ -162,6 +162,15 @@ def test_airways_joined_to_air_outside_the_body_are_refused_with_the_cause(phant
         segment_airways(CTVolume(hu, ct.ct_T_ijk, ct.info))
 
 
+def test_rounding_noise_in_the_affine_gives_the_same_mask(phantom, seg):
+    # a loader's arithmetic leaves 1e-16 in ct_T_ijk; it changed 99 voxels of this mask when
+    # the voxel size was taken from the matrix unrounded
+    m = phantom.ct.ct_T_ijk.copy()
+    m[:3, 2] = m[:3, 2] * (1 - 4e-16) + np.array([6e-17, -3e-16, 0.0])
+    again = segment_airways(CTVolume(phantom.ct.hu, m, phantom.ct.info))
+    np.testing.assert_array_equal(again.mask, seg.mask)
+
+
 def test_oblique_volume_is_refused():
     c, s = np.cos(np.radians(50)), np.sin(np.radians(50))
     rot = np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
