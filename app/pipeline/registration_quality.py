@@ -7,7 +7,7 @@ say so. The report is computed from what the registration itself sees (no ground
   the RMS over the inliers (residual under ``inlier_mm``) and the inlier fraction;
 - coverage: which centerline branches the trajectory explains (millimetres of inlier trajectory
   matched to each branch) and how many branches beyond the trachea are covered;
-- shape: the trajectory's spread about its main axis (second to first singular value); a survey
+- shape: the inliers' spread about their main axis (second to first singular value); a survey
   that stays in one straight airway (the trachea) cannot fix the rotation about that airway;
 - lever arm: how firmly the matched geometry holds the weakest rotation. A point matched to a
   tube only resists motion across the tube, so a small rotation by ``theta`` (about the axis
@@ -150,7 +150,9 @@ def assess_quality(points_em: NDArray, residuals_mm: NDArray, *, hypothesis_gap_
     inl = res < cfg.inlier_mm
     inlier_fraction = float(inl.mean()) if len(res) else 0.0
     rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("inf")
-    spread = _spread(points_em)
+    # over the inliers: one far spike (a distortion) would make the rest look like a line
+    pts = np.asarray(points_em, dtype=np.float64)
+    spread = _spread(pts[inl] if inl.sum() >= 3 else pts)
     reasons: list[str] = []
 
     # length of trajectory each point stands for: half its two neighbour gaps

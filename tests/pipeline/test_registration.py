@@ -361,3 +361,16 @@ def test_a_head_that_comes_back_where_it_began_is_registered(tree):
                  trajectory_directions=tool_z @ em_T_ct[:3, :3].T, centerline_branch_ids=ids,
                  trachea_ct=trachea)
     assert _angle_deg(res.ct_T_em, em_T_ct) < 1.0 and res.confidence == "high"
+
+
+def test_one_far_spike_does_not_make_the_survey_look_like_a_line(tree):
+    rng = np.random.default_rng(4)
+    em_T_ct = _random_pose(rng)
+    survey, z = _tool_axis_survey(tree)
+    traj = _place(survey, em_T_ct, rng)
+    traj[300] += 5e4  # a field-distortion spike 50 m off (under the 100 m glitch bound)
+    c, t, ids = _centerline(tree)
+    res = da_icp(traj, c, t, trajectory_directions=z @ em_T_ct[:3, :3].T,
+                 centerline_branch_ids=ids, trachea_ct=tree.by_name("Trachea").points)
+    assert res.quality.spread > 0.3 and not any("line" in r for r in res.quality.reasons)
+    assert _angle_deg(res.ct_T_em, em_T_ct) < 1.0
