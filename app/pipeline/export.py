@@ -388,8 +388,9 @@ def read_itk_tfm(path: str | os.PathLike) -> NDArray[np.float64]:
     Raises
     ------
     ExportError
-        If the header is missing, the file holds no or several transforms, the type is not an
-        affine/matrix-offset 3-D transform, or the matrix is not rigid.
+        If the header is missing, the file holds no or several transforms, the type is neither
+        an affine/matrix-offset 3-D transform nor another 3-D transform ITK can read, or the
+        matrix is not rigid.
     """
     p = Path(path)
     try:
@@ -414,15 +415,33 @@ def read_itk_tfm(path: str | os.PathLike) -> NDArray[np.float64]:
         raise ExportError(f"{p} holds {len(entries)} transforms; expected exactly one")
     entry = entries[0]
     kind = entry.get("Transform", "")
-    if kind not in _TFM_TYPES:
-        raise ExportError(f"{p}: transform type {kind!r} is not supported (expected one of "
-                          f"{', '.join(_TFM_TYPES)})")
+    if kind not in _TFM_TYPES:  # e.g. SimpleITK's Euler3D or VersorRigid3D: ITK reads it
+        return _invert(check_ct_T_em(_itk_matrix(p, kind), f"{p} matrix (em_T_ct)"))
     params = _floats(entry.get("Parameters", ""), f"{p} Parameters", 12)
     centre = _floats(entry.get("FixedParameters", "0 0 0"), f"{p} FixedParameters", 3)
     em_T_ct = np.eye(4)
     em_T_ct[:3, :3] = params[:9].reshape(3, 3)
     em_T_ct[:3, 3] = params[9:] + centre - em_T_ct[:3, :3] @ centre
     return _invert(check_ct_T_em(em_T_ct, f"{p} matrix (em_T_ct)"))
+
+
+def _itk_matrix(p: Path, kind: str) -> NDArray[np.float64]:
+    """The 4x4 of a 3-D transform of another ITK type (``Euler3DTransform``,
+    ``VersorRigid3DTransform``, ``Similarity3DTransform``...), read by SimpleITK and sampled
+    at the origin and the unit points (exact for any affine transform)."""
+    import SimpleITK as sitk
+
+    try:
+        t = sitk.ReadTransform(str(p))
+        o = np.array(t.TransformPoint((0.0, 0.0, 0.0)))
+        axes = [np.array(t.TransformPoint(tuple(e))) - o for e in np.eye(3)]
+    except (RuntimeError, TypeError) as exc:
+        raise ExportError(f"{p}: transform type {kind!r} cannot be read ({exc}); supported: "
+                          f"{', '.join(_TFM_TYPES)} and ITK's 3-D rigid types") from exc
+    m = np.eye(4)
+    m[:3, :3] = np.stack(axes, axis=1)
+    m[:3, 3] = o
+    return m
 
 
 # ------------------------------------------------------------------------------ Slicer RAS

@@ -207,10 +207,31 @@ def test_tfm_reader_takes_simpleitk_files_with_a_centre(ct_T_em: np.ndarray,
     np.testing.assert_allclose(read_itk_tfm(path), ct_T_em, atol=1e-9)
 
 
+@pytest.mark.parametrize("make", [
+    lambda: sitk.Euler3DTransform(),
+    lambda: sitk.VersorRigid3DTransform(),
+])
+def test_tfm_reader_takes_simpleitk_rigid_types(ct_T_em: np.ndarray, tmp_path: Path,
+                                                make) -> None:
+    # what SimpleITK's rigid registration writes: a rotation by parameters, with a centre
+    em_T_ct = invert_transform(ct_T_em)
+    tx = make()
+    tx.SetCenter((30.0, -20.0, 10.0))
+    tx.SetMatrix(em_T_ct[:3, :3].ravel().tolist())
+    c = np.array(tx.GetCenter())
+    tx.SetTranslation((em_T_ct[:3, 3] - c + em_T_ct[:3, :3] @ c).tolist())
+    path = tmp_path / "rigid.tfm"
+    sitk.WriteTransform(tx, str(path))
+    assert "Affine" not in path.read_text()
+    np.testing.assert_allclose(read_itk_tfm(path), ct_T_em, atol=1e-9)
+
+
 @pytest.mark.parametrize("text, message", [
     ("hello\n", "not an ITK text transform"),
-    ("#Insight Transform File V1.0\n#Transform 0\nTransform: Euler3DTransform_double_3_3\n"
-     "Parameters: 0 0 0 0 0 0\nFixedParameters: 0 0 0 0\n", "not supported"),
+    ("#Insight Transform File V1.0\n#Transform 0\nTransform: BSplineTransform_double_3_3\n"
+     "Parameters: 0 0 0 0 0 0\nFixedParameters: 0 0 0 0\n", "cannot be read"),
+    ("#Insight Transform File V1.0\n#Transform 0\nTransform: ScaleTransform_double_3_3\n"
+     "Parameters: 2 2 2\nFixedParameters: 0 0 0\n", "not orthonormal"),
     ("#Insight Transform File V1.0\n#Transform 0\nTransform: AffineTransform_double_3_3\n"
      "Parameters: 1 0 0 0 1 0 0 0 1\nFixedParameters: 0 0 0\n", "expected 12 numbers"),
     ("#Insight Transform File V1.0\n#Transform 0\nTransform: AffineTransform_double_3_3\n"
