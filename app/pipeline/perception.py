@@ -7,6 +7,7 @@ reads the true geometry, for the upper-bound benchmark only) both produce an
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -16,6 +17,8 @@ from numpy.typing import NDArray
 
 __all__ = ["AirwayPrediction", "Perceiver", "PredictionSmoother", "describe_perceiver",
            "steering_angles"]
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +47,28 @@ class AirwayPrediction:
     p_sub_visible: NDArray[np.float64]
     reference_cam_mm: NDArray[np.float64]
     direction_cam: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        """Non-finite values (a network's NaN) never reach the controller: a non-finite
+        probability reads 0, and an airway with a non-finite reference point or direction
+        reads not visible, its point and direction zero and +z."""
+        p, sub = np.asarray(self.p_visible, float), np.asarray(self.p_sub_visible, float)
+        ref, d = np.asarray(self.reference_cam_mm, float), np.asarray(self.direction_cam, float)
+        if p.ndim != 1 or sub.shape != p.shape or ref.shape != (len(p), 3) \
+                or d.shape != ref.shape:
+            return  # not per-airway arrays: left as they are for the consumer to refuse
+        bad = ~(np.all(np.isfinite(ref), axis=1) & np.all(np.isfinite(d), axis=1))
+        if not (bad.any() or not np.all(np.isfinite(p)) or not np.all(np.isfinite(sub))):
+            return
+        logger.warning("frame %s: non-finite prediction for airway(s) %s; read as not visible",
+                       self.frame_index, np.flatnonzero(bad | ~np.isfinite(p)).tolist()[:10])
+        p = np.where(np.isfinite(p) & ~bad, p, 0.0)
+        sub = np.where(np.isfinite(sub) & ~bad, sub, 0.0)
+        ref = np.where(bad[:, None], 0.0, ref)
+        d = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), d)
+        for name, value in (("p_visible", p), ("p_sub_visible", sub),
+                            ("reference_cam_mm", ref), ("direction_cam", d)):
+            object.__setattr__(self, name, value)
 
     def visible(self, airway_id: int, threshold: float = 0.5) -> bool:
         return 0 <= airway_id < len(self.p_visible) and self.p_visible[airway_id] >= threshold

@@ -174,6 +174,9 @@ class ControllerConfig:
     waypoint_pass_mm: float = 6.0
     max_contacts: int = 12
     max_airway_s: float = 30.0
+    # one back-off or one backtrack hop that takes longer is stuck (or aims below the floor)
+    max_retract_s: float = 30.0
+    min_insertion_mm: float = 0.0  # the robot's insertion floor: no retraction aims below it
     backoff_force_n: float = 0.12
     contact_velocity_fraction: float = 0.4
 
@@ -198,6 +201,7 @@ class _State:
     last_seen_s: float = 0.0
     resume_mode: Mode = Mode.ADVANCE
     backoff_to_mm: float = 0.0
+    retract_since_s: float = 0.0  # driven_s when the current backoff or backtrack began
     search_from_mm: float = 0.0
     search_since_s: float = 0.0
     stuck_count: int = 0
@@ -215,11 +219,17 @@ class TraversalController:
 
     def __init__(self, tree: AirwayTree, route: Route, config: ControllerConfig | None = None
                  ) -> None:
+        bad = sorted({int(i) for i in (*route.ids, *route.landmark_ids)
+                      if not 0 <= int(i) < len(tree)})
+        if bad:
+            raise RouteError(f"route airway id(s) {bad} are not in this tree of {len(tree)} "
+                             "branches (a route of another plan?)")
         self.tree = tree
         self.route = route
         self.config = config or ControllerConfig()
         self._s = _State()
         self._s.entry_mm[route.ids[0]] = 0.0
+        self._robot: RobotReading | None = None  # the last reading: an abort holds its bend
 
     @property
     def mode(self) -> Mode:
@@ -244,13 +254,16 @@ class TraversalController:
         return min(1.0, self._s.step / max(1, len(self.route.ids) - 1))
 
     def abort(self, reason: str) -> ControllerOutput:
+        """End the survey: zero velocity, the bend held where it is."""
         self._s.mode = Mode.ABORTED
-        return self._out(0.0, None, (("aborted", reason),))
+        return self._out(0.0, None, (("aborted", reason),), self._robot)
 
     def _back_off(self, robot: RobotReading, mm: float) -> None:
         s = self._s
         s.resume_mode, s.mode = s.mode, Mode.BACKOFF
-        s.backoff_to_mm = robot.insertion_mm - mm
+        # never below the insertion floor: a target it cannot reach would retract forever
+        s.backoff_to_mm = max(robot.insertion_mm - mm, self.config.min_insertion_mm)
+        s.retract_since_s = s.driven_s
 
     def _give_up(self, reason: str, events: list) -> ControllerOutput:
         """Leave out the landmarks in the current airway's subtree and go back to its parent
@@ -285,7 +298,7 @@ class TraversalController:
             events.append(("done", self._end_message()))
             return self._out(0.0, (0.0, 0.0), events)
         s.step = leave - 1  # the route's last step in the subtree: ``cur`` itself
-        s.mode = Mode.BACKTRACK
+        s.mode, s.retract_since_s = Mode.BACKTRACK, s.driven_s
         return self._out(-self.config.backtrack_velocity_mm_s, (0.0, 0.0), events)
 
     def _blocked_at_landmark(self, pred: AirwayPrediction, events: list) -> bool:
@@ -323,7 +336,7 @@ class TraversalController:
             s.mode = Mode.DONE
             events.append(("done", self._end_message()))
             return self._out(0.0, None, events, robot)
-        s.mode = Mode.BACKTRACK
+        s.mode, s.retract_since_s = Mode.BACKTRACK, s.driven_s
         return self._out(-self.config.backtrack_velocity_mm_s, (0.0, 0.0), events)
 
     def _note_passed(self, pred: AirwayPrediction, airway: int, events: list) -> None:
@@ -426,6 +439,7 @@ class TraversalController:
         if s.mode in (Mode.DONE, Mode.ABORTED):
             return self._out(0.0, None, robot=robot)
         events: list[tuple[str, str]] = []
+        self._robot = robot
         # the last tick's steering command lives on only through an advance or a hold
         held, s.bend_target = s.bend_target, None
         if s.last_tick_s is not None:  # a pause or a takeover between ticks does not count
@@ -449,6 +463,10 @@ class TraversalController:
                 return self._give_up(f"{n} wall contact{'s' * (n != 1)}", events)
             self._back_off(robot, cfg.backoff_mm)
             events.append(("contact", f"wall contact: backing off {cfg.backoff_mm:g} mm"))
+        if s.mode in (Mode.BACKOFF, Mode.BACKTRACK) and \
+                now - s.retract_since_s > cfg.max_retract_s:  # stuck, or a floor not reached
+            return self.abort(f"{cfg.max_retract_s:g} s retracting without getting back "
+                              f"({s.mode.value} in {self._name(self.current_id)})")
         if s.mode == Mode.BACKOFF:
             if robot.insertion_mm > s.backoff_to_mm:
                 # retract, still turning toward the aim point when it is seen
@@ -474,7 +492,8 @@ class TraversalController:
                                                                self.route.ids[fwd_k]):
                 s.step = fwd_k - 1  # out far enough: the way on is in view
             else:
-                leave_at = s.entry_mm.get(cur, 0.0) - cfg.backtrack_margin_mm
+                leave_at = max(s.entry_mm.get(cur, 0.0) - cfg.backtrack_margin_mm,
+                               cfg.min_insertion_mm)
                 if robot.insertion_mm > leave_at:
                     return self._out(-cfg.backtrack_velocity_mm_s, (0.0, 0.0), events)
                 s.step += 1
@@ -484,7 +503,7 @@ class TraversalController:
             events.append(("back", f"back in {self._name(self.current_id)}"))
             cur, nxt = self.current_id, self._next_id()
             if nxt is not None and nxt == self.tree[cur].parent_id:
-                s.mode = Mode.BACKTRACK
+                s.mode, s.retract_since_s = Mode.BACKTRACK, s.driven_s
                 return self._out(-cfg.backtrack_velocity_mm_s, (0.0, 0.0), events)
             seen = pred.visible(cur, cfg.visible_threshold)
             if seen:

@@ -135,16 +135,16 @@ def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search_not_
     tree = small_tree()
     cfg = ControllerConfig(lost_after_s=0.3, max_search_mm=20.0)
     c = TraversalController(tree, plan_route(tree), cfg)
-    c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 10.0))
-    out = c.step(prediction(0.1, {}), reading(0.1, 11.0))
+    c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 30.0))
+    out = c.step(prediction(0.1, {}), reading(0.1, 31.0))
     assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s == 0.0  # hold a moment
-    out = c.step(prediction(0.4, {}), reading(0.4, 11.0))
+    out = c.step(prediction(0.4, {}), reading(0.4, 31.0))
     assert out.mode == Mode.SEARCH and out.insertion_velocity_mm_s < 0
-    out = c.step(prediction(0.5, {0: (0, 0, 40.0)}), reading(0.5, 9.0))
+    out = c.step(prediction(0.5, {0: (0, 0, 40.0)}), reading(0.5, 29.0))
     assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s > 0
-    c.step(prediction(0.6, {}), reading(0.6, 9.0))
-    c.step(prediction(1.0, {}), reading(1.0, 9.0))
-    out = c.step(prediction(1.1, {}), reading(1.1, -12.0))  # 21 mm retracted, still lost
+    c.step(prediction(0.6, {}), reading(0.6, 29.0))
+    c.step(prediction(1.0, {}), reading(1.0, 29.0))
+    out = c.step(prediction(1.1, {}), reading(1.1, 8.0))  # 21 mm retracted, still lost
     assert out.mode == Mode.ABORTED and "lost" in out.events[-1][1]
     # at the start, nothing to retract: the search ends after max_search_s of driving instead
     c = TraversalController(tree, plan_route(tree), replace(cfg, max_search_s=5.0))
@@ -446,3 +446,48 @@ def test_smoother_averages_holds_a_dropping_airway_and_restarts_after_a_gap():
     assert d.p_visible[0] == 0.0 and d.p_visible[2] == 1.0
     with pytest.raises(ValueError):
         PredictionSmoother(0.0)
+
+
+def test_a_back_off_near_the_insertion_floor_ends_there_instead_of_retracting_forever():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree))
+    c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 1.0))
+    out = c.step(prediction(0.1, {0: (0, 0, 40.0)}), reading(0.1, 1.0, stuck=True))
+    assert out.mode == Mode.BACKOFF and out.insertion_velocity_mm_s < 0  # 6 mm: below 0
+    out = c.step(prediction(0.2, {0: (0, 0, 40.0)}), reading(0.2, 0.0))  # at the floor
+    assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s > 0
+
+
+def test_a_retraction_that_never_gets_back_aborts_holding_the_bend():
+    tree = small_tree()
+    cfg = ControllerConfig(max_retract_s=3.0)
+    c = TraversalController(tree, plan_route(tree), cfg)
+    c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 50.0))
+    c.step(prediction(0.1, {0: (0, 0, 40.0)}), reading(0.1, 50.0, stuck=True))
+    t, out = 0.1, None
+    for _ in range(40):  # the robot reports no retraction at all (stuck backing off)
+        t += 0.1
+        out = c.step(prediction(t, {0: (0, 0, 40.0)}), reading(t, 50.0, pitch=0.3, yaw=-0.2))
+        if out.mode == Mode.ABORTED:
+            break
+    assert out.mode == Mode.ABORTED and "retracting" in out.events[-1][1]
+    assert (out.pitch_rad, out.yaw_rad) == (0.3, -0.2) and out.insertion_velocity_mm_s == 0.0
+
+
+def test_a_non_finite_prediction_reads_as_not_visible():
+    pred = prediction(0.0, {0: (0, 0, 40.0), 1: (np.nan, 0.0, 10.0)})
+    pred.p_sub_visible[2] = np.inf
+    clean = AirwayPrediction(pred.t_s, pred.frame_index, pred.p_visible, pred.p_sub_visible,
+                             pred.reference_cam_mm, pred.direction_cam)
+    assert clean.visible(0) and not clean.visible(1) and not clean.sub_visible(2)
+    assert np.all(np.isfinite(clean.reference_cam_mm)) and np.all(np.isfinite(clean.p_visible))
+    tree = small_tree()
+    out = TraversalController(tree, plan_route(tree)).step(clean, reading(0.0, 10.0))
+    assert math.isfinite(out.pitch_rad) and math.isfinite(out.yaw_rad)
+
+
+def test_a_route_of_another_tree_is_refused():
+    tree = small_tree()
+    route = plan_route(tree)
+    with pytest.raises(RouteError, match=r"\[42\] are not in this tree of 9"):
+        TraversalController(tree, replace(route, ids=(*route.ids, 42)))

@@ -158,7 +158,8 @@ def targets_from_batch(batch: Mapping[str, Any], *, device: torch.device | str |
 def adaptive_weight(position_mm: torch.Tensor, is_vis: torch.Tensor,
                     weights: LossWeights = LossWeights()) -> torch.Tensor:
     """Eq. 9: ``f = max(c5, c6 - c7 * ||y_p||)``, ``||y_p||`` in ``weights.length_unit_mm``
-    (cm by default); 0 for airways that are not visible. (B, A, 3), (B, A) -> (B, A)."""
+    (cm by default), the distance taken as 0 for airways that are not visible (so f = c6;
+    eq. 8 masks their terms anyway). (B, A, 3), (B, A) -> (B, A)."""
     vis = is_vis > 0.5
     dist = torch.linalg.vector_norm(torch.nan_to_num(position_mm), dim=-1)
     dist = torch.where(vis, dist, torch.zeros_like(dist)) / weights.length_unit_mm

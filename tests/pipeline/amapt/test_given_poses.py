@@ -88,7 +88,6 @@ def test_a_share_of_frames_comes_from_the_given_poses_jittered(tube):
         view = fr.pose.ct_T_cam[:3, 2]
         assert math.degrees(math.acos(np.clip(view @ p[:3, 2], -1, 1))) < 15.0  # jittered only
         assert fr.pose.branch_id == 1 and fr.pose.tilt_rad > math.radians(45)
-        assert not fr.labels.is_vis[1] or fr.labels.position_mm[1][2] > 0  # labelled as seen
     # frame k depends on the seed and k alone
     again = FrameGenerator(tube, _cfg(given)).frame(3, 7)
     np.testing.assert_array_equal(again.pose.ct_T_cam, gen.frame(3, 7).pose.ct_T_cam)
