@@ -97,6 +97,15 @@ def name_branches(tree: AirwayTree) -> NamingResult:
             if kids:
                 a, b = sorted(kids, key=key)
                 names[a], names[b] = first, second
+        rul = next((k for k, v in names.items() if v == "RUL"), None)
+        if rul is not None and _centroid(tree, rul)[2] <= tree[rmb].points[-1][2]:
+            # the upper lobe's bronchus rises from the RMB's end; one that does not is another
+            # lobe's (after a right upper lobectomy, or with a tracheal bronchus)
+            for k in [k for k, v in names.items() if v in ("RUL", "BronInt")]:
+                del names[k]
+            notes.append("the right main bronchus's upper branch does not rise (a right upper "
+                         "lobectomy, or a tracheal bronchus?): RUL, BronInt and the right "
+                         "lobes below them are not named; check the airway in the 3D view")
         if "BronInt" in names.values():
             bi = next(k for k, v in names.items() if v == "BronInt")
             kids = two_largest(bi)
