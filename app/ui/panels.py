@@ -5,7 +5,9 @@ notifications) over the one shared :class:`~app.workflow.Workflow`. Callbacks on
 workflow; a refusal (:class:`~app.workflow.WorkflowError`) or failure is shown to that
 client as a notification with its hint. :meth:`ProcedurePanel.refresh` redraws every status
 from a :class:`~app.workflow.WorkflowSnapshot`; buttons that change the procedure are disabled
-for observers, except the emergency stop.
+for observers, except the emergency stop, and for the client in control while their step
+cannot act (Plan before a CT is loaded, Accept with no registration pending, a step's Cancel
+while another runs...). The workflow refuses such calls anyway, with a hint.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ class ProcedurePanel:
     demo_ct: Path | None = None
     steps: dict[Step, _StepWidgets] = field(default_factory=dict)
     controls: list[Any] = field(default_factory=list)
+    _when: dict[int, Callable[[WorkflowSnapshot], bool]] = field(default_factory=dict)
     revision: int = -1
     folder: str | None = None
 
@@ -103,11 +106,16 @@ class ProcedurePanel:
                 self.notify(f"{name} failed", str(e) or type(e).__name__, "red")
         return callback
 
-    def _button(self, gui, label: str, fn, *, always: bool = False, color=None):
+    def _button(self, gui, label: str, fn, *, always: bool = False, color=None,
+                when: Callable[[WorkflowSnapshot], bool] | None = None):
+        """A button calling ``fn(client)``; unless ``always``, enabled only for the client in
+        control, and only while ``when(snapshot)`` holds (the step it acts on can act)."""
         b = gui.add_button(label, color=color)
         b.on_click(self._guard(label, fn))
         if not always:
             self.controls.append(b)
+            if when is not None:
+                self._when[id(b)] = when
         return b
 
     def notify(self, title: str, body: str, color: str = "blue") -> None:
@@ -185,8 +193,9 @@ class ProcedurePanel:
         with self._step_folder(gui, Step.PLAN):
             self.seed = gui.add_text("Seed point x y z (mm, optional)", initial_value="")
             self.threshold = gui.add_text("Threshold HU (optional)", initial_value="")
-            self._button(gui, "Plan", self._start_plan)
-            self._button(gui, "Cancel planning", lambda c: self.workflow.cancel(c, Step.PLAN))
+            self._button(gui, "Plan", self._start_plan, when=_can_plan)
+            self._button(gui, "Cancel planning", lambda c: self.workflow.cancel(c, Step.PLAN),
+                         when=lambda s: s.busy is Step.PLAN)
             self.plan_md = gui.add_markdown("")
 
     def _start_plan(self, client: Any) -> None:
@@ -205,9 +214,10 @@ class ProcedurePanel:
             self.train_minutes = gui.add_number("Training minutes", initial_value=20.0,
                                                 min=1.0, max=600.0, step=1.0,
                                                 hint="only for " + TRAIN_KIND)
-            self._button(gui, "Prepare model", self._start_model)
+            self._button(gui, "Prepare model", self._start_model, when=_can_prepare)
             self._button(gui, "Cancel training",
-                         lambda c: self.workflow.cancel(c, Step.MODEL))
+                         lambda c: self.workflow.cancel(c, Step.MODEL),
+                         when=lambda s: s.busy is Step.MODEL)
             self.model_md = gui.add_markdown("")
 
     def _start_model(self, client) -> None:
@@ -221,19 +231,20 @@ class ProcedurePanel:
             self.speed = gui.add_slider("Speed (x real time)", min=0.25, max=4.0, step=0.25,
                                         initial_value=1.0)
             self._button(gui, "Start traversal", lambda c: wf.start_drive(
-                c, speed=float(self.speed.value)))
-            self._button(gui, "Pause", lambda c: wf.pause_drive(c))
-            self._button(gui, "Resume", lambda c: wf.resume_drive(c))
-            self._button(gui, "Stop", lambda c: wf.stop_drive(c))
+                c, speed=float(self.speed.value)), when=_can_start)
+            self._button(gui, "Pause", lambda c: wf.pause_drive(c), when=_driving)
+            self._button(gui, "Resume", lambda c: wf.resume_drive(c), when=_driving)
+            self._button(gui, "Stop", lambda c: wf.stop_drive(c), when=_driving)
             self.drive_md = gui.add_markdown("")
             with gui.add_folder("Manual teleoperation", expand_by_default=False):
-                self._button(gui, "Take over", lambda c: wf.take_over(c))
+                self._button(gui, "Take over", lambda c: wf.take_over(c), when=_driving)
                 self.pitch = gui.add_slider("Pitch (deg)", min=-60, max=60, step=5,
                                             initial_value=0)
                 self.yaw = gui.add_slider("Yaw (deg)", min=-60, max=60, step=5, initial_value=0)
                 for label, v in (("Insert", 3.0), ("Hold", 0.0), ("Retract", -3.0)):
-                    self._button(gui, label, lambda c, v=v: wf.teleop(c, self._command(v)))
-                self._button(gui, "Hand back", lambda c: wf.hand_back(c))
+                    self._button(gui, label, lambda c, v=v: wf.teleop(c, self._command(v)),
+                                 when=_driving)
+                self._button(gui, "Hand back", lambda c: wf.hand_back(c), when=_driving)
 
     def _command(self, velocity_mm_s: float) -> RobotCommand:
         return RobotCommand(insertion_velocity_mm_s=velocity_mm_s,
@@ -243,15 +254,17 @@ class ProcedurePanel:
     def _register(self, gui) -> None:
         wf = self.workflow
         with self._step_folder(gui, Step.REGISTER):
-            self._button(gui, "Register (DA-ICP)", lambda c: wf.start_register(c))
+            self._button(gui, "Register (DA-ICP)", lambda c: wf.start_register(c),
+                         when=_can_register)
             self.reg_md = gui.add_markdown("")
-            self._button(gui, "Accept", lambda c: wf.accept_registration(c))
-            self._button(gui, "Reject", lambda c: wf.reject_registration(c))
+            self._button(gui, "Accept", lambda c: wf.accept_registration(c), when=_pending)
+            self._button(gui, "Reject", lambda c: wf.reject_registration(c), when=_pending)
 
     def _export(self, gui) -> None:
         with self._step_folder(gui, Step.EXPORT):
             for fmt, (suffix, _, _) in FORMATS.items():
-                self._button(gui, f"Download {suffix}", lambda c, f=fmt: self._download(c, f))
+                self._button(gui, f"Download {suffix}", lambda c, f=fmt: self._download(c, f),
+                             when=_accepted)
             gui.add_markdown("\n".join(f"- `{s}`: {w}" for s, _, w in FORMATS.values()))
             self.igtl_host = gui.add_text("OpenIGTLink host", initial_value="127.0.0.1")
             self.igtl_port = gui.add_number("Port", initial_value=18944, min=1, max=65535, step=1)
@@ -259,7 +272,7 @@ class ProcedurePanel:
                                                initial_value=next(iter(PUSH_FRAMES)))
             self._button(gui, "Push over OpenIGTLink", lambda c: self.workflow.push_igtl(
                 c, self.igtl_host.value, int(self.igtl_port.value),
-                em_input=PUSH_FRAMES[self.igtl_frame.value]))
+                em_input=PUSH_FRAMES[self.igtl_frame.value]), when=_accepted)
             self.export_md = gui.add_markdown("")
 
     def _download(self, client: Any, fmt: str) -> None:
@@ -284,7 +297,8 @@ class ProcedurePanel:
         self.pass_to.options = others
         mine = holder == me
         for w in self.controls:
-            w.disabled = not mine
+            when = self._when.get(id(w))
+            w.disabled = not mine or (when is not None and not when(snap))
         self.take.disabled = holder is not None
         for step, w in self.steps.items():
             v = snap.step(step)
@@ -301,6 +315,38 @@ class ProcedurePanel:
         self.drive_md.content = drive_markdown(snap.drive)
         self.reg_md.content = _registration_markdown(snap)
         self.export_md.content = "\n".join(f"- {e}" for e in snap.exports)
+
+
+def _idle(s: WorkflowSnapshot) -> bool:
+    return s.busy is None and s.step(Step.DRIVE).status is not StepStatus.RUNNING
+
+
+def _can_plan(s: WorkflowSnapshot) -> bool:
+    return _idle(s) and s.step(Step.LOAD_CT).status is StepStatus.DONE
+
+
+def _can_prepare(s: WorkflowSnapshot) -> bool:
+    return _idle(s) and s.step(Step.PLAN).status is StepStatus.DONE
+
+
+def _can_start(s: WorkflowSnapshot) -> bool:
+    return _idle(s) and s.step(Step.MODEL).status is StepStatus.DONE
+
+
+def _driving(s: WorkflowSnapshot) -> bool:
+    return s.step(Step.DRIVE).status is StepStatus.RUNNING
+
+
+def _can_register(s: WorkflowSnapshot) -> bool:
+    return _idle(s) and s.step(Step.DRIVE).status in (StepStatus.DONE, StepStatus.FAILED)
+
+
+def _pending(s: WorkflowSnapshot) -> bool:
+    return s.registration is not None and s.registration.state == "pending"
+
+
+def _accepted(s: WorkflowSnapshot) -> bool:
+    return s.registration is not None and s.registration.state == "accepted"
 
 
 def drive_markdown(d: DriveView | None) -> str:
