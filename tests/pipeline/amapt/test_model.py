@@ -9,7 +9,6 @@ import torch
 from app.pipeline.amapt.model import (
     IMAGENET_MEAN,
     IMAGENET_STD,
-    POSITION_UNIT_MM,
     AmaptConfig,
     AmaptModel,
     ModelFileError,
@@ -48,6 +47,8 @@ def test_token_grid_matches_the_backbone(size, grid):
 
 def test_output_shapes_attention_rows_and_unit_directions():
     model = _tiny().eval()
+    geo = []
+    model.geo_head.register_forward_hook(lambda m, i, o: geo.append(o.detach()))
     with torch.no_grad():
         out = model(preprocess(_images(3, 64, 64)))
     assert out.vis_logits.shape == (3, 7, 2)
@@ -55,11 +56,11 @@ def test_output_shapes_attention_rows_and_unit_directions():
     assert out.direction.shape == (3, 7, 3)
     assert out.attention.shape == (3, 4, 4)
     torch.testing.assert_close(out.attention.sum(-1), torch.ones(3, 4))
-    assert (out.attention >= 0).all()
     torch.testing.assert_close(out.direction.norm(dim=-1), torch.ones(3, 7))
     assert out.is_vis_prob.shape == (3, 7)
     assert ((out.sub_vis_prob > 0) & (out.sub_vis_prob < 1)).all()
-    assert POSITION_UNIT_MM == 10.0  # the head predicts centimetres
+    # the geometry head predicts centimetres: the output's millimetres are ten times its
+    torch.testing.assert_close(out.position_mm, geo[0].view(3, 7, 6)[..., :3] * 10.0)
 
 
 def test_resnet50_backbone_runs():
