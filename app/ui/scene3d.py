@@ -158,14 +158,15 @@ class SceneView:
         with self.server.atomic():
             self._tip.wxyz, self._tip.position, self._tip.visible = (w, x, y, z), position, True
 
-    def show_review(self, points_em: NDArray | None, upto: int) -> None:
-        """A replayed session's trajectory up to sample ``upto`` (purple, tracker frame)."""
+    def show_review(self, points_em: NDArray | None, upto: int, scene=None) -> None:
+        """A replayed session's trajectory up to sample ``upto`` (purple, tracker frame), in
+        ``scene``: the replaying browser's own (``client.scene``), else the shared one."""
+        scene = scene if scene is not None else self.server.scene
         if points_em is None or upto <= 0:
-            self.server.scene.remove_by_name("/review")
+            scene.remove_by_name("/review")
             return
         pts = points_em[:upto]
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts):
-            self.server.scene.add_point_cloud("/review", self._to_scene(pts[::4]),
-                                              colors=(160, 60, 220), point_size=1.2 * M_PER_MM,
-                                              point_shape="circle")
+            scene.add_point_cloud("/review", self._to_scene(pts[::4]), colors=(160, 60, 220),
+                                  point_size=1.2 * M_PER_MM, point_shape="circle")

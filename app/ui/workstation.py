@@ -96,8 +96,8 @@ LEGEND_3D = (
     "targets (blue). EM trajectory: *orange* as recorded, in the tracker's own frame: where it "
     "lies against the airway means nothing before registration; *green* once registered, "
     "mapped into the CT; "
-    "DA-ICP points green (0 mm) to red (5 mm or more). *Purple*: a replayed session from the "
-    "Review tab, as recorded (tracker frame), shown to every browser."
+    "DA-ICP points green (0 mm) to red (5 mm or more). *Purple*: a session this browser "
+    "replays in the Review tab, as recorded (tracker frame); other browsers do not see it."
 )
 
 class WorkstationApp:
@@ -168,7 +168,9 @@ class WorkstationApp:
             residual_plot = _plot(gui, "Registration residuals per point", "point",
                                   "residual (mm)", "#0072B2")
         with tabs.add_tab("Review"):
-            review = ReviewPanel(client, self.workflow.review, self.scene.show_review,
+            review = ReviewPanel(client, self.workflow.review,  # its 3D: this browser's only
+                                 lambda pts, upto: self.scene.show_review(pts, upto,
+                                                                          client.scene),
                                  self._route_names)
         with self._lock:
             self._clients[client.client_id] = _Client(proc, review, stream, overlay, live,
