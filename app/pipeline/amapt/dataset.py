@@ -528,6 +528,9 @@ def generate_dataset(scene: LumenScene, out_dir: str | os.PathLike, n_frames: in
         raise ValueError(f"seed must be >= 0, got {seed}")
     out = Path(out_dir)
     report = progress or (lambda f, m: None)
+    if resume and overwrite:
+        raise ValueError("resume or overwrite, not both: resume continues the frames there, "
+                         "overwrite deletes them")
     manifest = _manifest(scene, cfg, seed, n_frames)
     if (out / MANIFEST).exists() and overwrite:
         for p in out.iterdir():
@@ -536,7 +539,9 @@ def generate_dataset(scene: LumenScene, out_dir: str | os.PathLike, n_frames: in
     if (out / MANIFEST).exists():
         if not resume:
             raise FileExistsError(f"{out} already holds a dataset (resume or overwrite it)")
-        old = open_dataset(out).manifest
+        existing = open_dataset(out)
+        existing.verify()  # a damaged shard is found before new frames are rendered after it
+        old = existing.manifest
         diff = _compatible(old, manifest)
         if diff:
             raise DatasetError(f"{out / MANIFEST}: cannot resume, it differs in {', '.join(diff)}")

@@ -473,14 +473,24 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
     ``tree`` (the data set's airway tree) restricts the validation metrics to generations 0-3.
     ``progress(fraction, message)`` is called after every step (rank 0 only); raising from it
     stops the run (the last checkpoint stays). ``clock`` measures ``time_budget_s``.
-    Raises ``FileExistsError`` when ``out_dir`` holds a checkpoint and ``resume`` is False, and
-    :class:`CheckpointError` when the checkpoint belongs to another run.
+    Raises ``FileExistsError`` when ``out_dir`` holds a checkpoint and ``resume`` is False, or
+    a model or history without a checkpoint (a finished run is never overwritten);
+    ``FileNotFoundError`` when ``resume`` finds no checkpoint; :class:`CheckpointError` when
+    the checkpoint belongs to another run.
     """
     t_start = clock()
     out = Path(out_dir)
     ckpt_path = out / CHECKPOINT
     if ckpt_path.exists() and not resume:
         raise FileExistsError(f"{ckpt_path} exists: resume the run or choose another folder")
+    if not ckpt_path.exists():
+        if resume:
+            raise FileNotFoundError(f"{ckpt_path} not found: nothing to resume (train into a "
+                                    "new folder, or resume one that holds a checkpoint)")
+        finished = [out / name for name in (MODEL, HISTORY) if (out / name).exists()]
+        if finished:  # a finished run (its checkpoint removed): never overwrite it
+            raise FileExistsError(f"{finished[0]} exists: {out} holds a trained model; choose "
+                                  "another folder")
     device, env = _setup_device(config)
     report = progress if (progress is not None and env.main) else (lambda f, m: None)
 
@@ -537,6 +547,9 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
             order = order[env.rank::env.world][:per_rank]
         net.train()
         for b in range(batch0, n_batches):
+            if config.max_steps is not None and step >= config.max_steps:  # resumed at it
+                stopped, batch0 = True, b
+                break
             idx = order[b * config.batch_size:(b + 1) * config.batch_size]
             images, targets = _batch(frames, idx, gaze, exists, device)
             done = step / max(total, 1)

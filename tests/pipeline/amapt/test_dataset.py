@@ -390,6 +390,16 @@ def test_determinism_by_seed_and_resume(bifurcation, tmp_path):
     with pytest.raises(DatasetError, match="generator"):  # frames of another shading
         generate_dataset(scene, tmp_path / "r", 4, seed=7, resume=True,
                          config=replace(cfg, smooth_shading=not cfg.smooth_shading))
+    with pytest.raises(ValueError, match="not both"):
+        generate_dataset(scene, tmp_path / "r", 4, seed=7, config=cfg, resume=True,
+                         overwrite=True)
+    shard = tmp_path / "r" / "shard_00000.npz"
+    good = shard.read_bytes()
+    shard.write_bytes(good[:100] + bytes([good[100] ^ 0xFF]) + good[101:])  # same size
+    with pytest.raises(DatasetError, match="shard_00000"):  # found before rendering on
+        generate_dataset(scene, tmp_path / "r", 4, seed=7, config=cfg, resume=True)
+    assert len(open_dataset(tmp_path / "r")) == 3  # nothing appended
+    shard.write_bytes(good)
     r = generate_dataset(scene, tmp_path / "r", 4, seed=7, config=cfg, resume=True)
     assert [s["n_frames"] for s in r.shards] == [2, 1, 1]
     for key, arr in r.load().items():

@@ -89,6 +89,20 @@ def test_resume_equals_an_uninterrupted_run(tiny, tmp_path):
     with pytest.raises(CheckpointError, match="lr"):
         train(TrainConfig(epochs=3, kl=False, **{**TINY, "lr": 5e-4}), ds, tmp_path / "part",
               resume=True)
+    # resumed at its step limit: it writes the model again, and takes no step more
+    again = train(TrainConfig(epochs=2, kl=False, max_steps=3, **TINY), ds, tmp_path / "full",
+                  resume=True)
+    assert again.steps == 4  # "full" ended at 4 steps, over the limit of 3: none added
+    again = train(TrainConfig(epochs=2, kl=False, max_steps=3, **TINY), ds, tmp_path / "p3")
+    again = train(TrainConfig(epochs=2, kl=False, max_steps=3, **TINY), ds, tmp_path / "p3",
+                  resume=True)
+    assert again.steps == 3
+    # a finished model without its checkpoint is never overwritten; nothing to resume either
+    (tmp_path / "full" / "checkpoint.pt").unlink()
+    with pytest.raises(FileExistsError, match="holds a trained model"):
+        train(TrainConfig(epochs=2, kl=False, **TINY), ds, tmp_path / "full")
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train(TrainConfig(epochs=2, kl=False, **TINY), ds, tmp_path / "new", resume=True)
 
 
 def test_the_cosine_schedule_falls_to_a_fiftieth(tiny, tmp_path):
