@@ -329,8 +329,7 @@ def _shared(h: DicomHeader) -> dict[str, tuple[NDArray[np.float64], float]]:
 def _majority(values: NDArray[np.float64], tol: float) -> int:
     """Index of a row of ``values`` (N, d) equal, within about ``tol``, to most other rows."""
     keys = np.round(values / tol) if tol > 0 else values
-    unique, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    del unique
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     return int(np.flatnonzero(inverse.ravel() == int(np.argmax(counts)))[0])
 
 

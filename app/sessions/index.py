@@ -125,14 +125,7 @@ class SessionIndex:
 
         Folders that are not sessions are skipped (logged). Returns the number indexed.
         """
-        entries = []
-        for sub in sorted(p for p in self.root.iterdir() if p.is_dir()):
-            if not (sub / SESSION_JSON).is_file():
-                continue
-            try:
-                entries.append(self._entry(sub))
-            except (SessionError, ValueError, TypeError) as e:  # one bad folder, not all
-                logger.warning("not indexed: %s: %s", sub, e)
+        entries = self._entries_under_root()
         with self._write() as con:
             con.execute("DELETE FROM sessions")
             for e in entries:
@@ -149,15 +142,7 @@ class SessionIndex:
             known = dict(con.execute("SELECT folder, session_id FROM sessions").fetchall())
             recording = {f for (f,) in con.execute(
                 "SELECT folder FROM sessions WHERE status = 'recording'").fetchall()}
-        new = []
-        for sub in sorted(p for p in self.root.iterdir() if p.is_dir()):
-            if (sub.name in known and sub.name not in recording) \
-                    or not (sub / SESSION_JSON).is_file():
-                continue
-            try:
-                new.append(self._entry(sub))
-            except (SessionError, ValueError, TypeError) as e:  # one bad folder, not all
-                logger.warning("not indexed: %s: %s", sub, e)
+        new = self._entries_under_root(skip=set(known) - recording)
         gone = [sid for folder, sid in known.items()
                 if not (self.root / folder / SESSION_JSON).is_file()]
         with self._write() as con:
@@ -166,6 +151,19 @@ class SessionIndex:
             for sid in gone:
                 con.execute("DELETE FROM sessions WHERE session_id = ?", (sid,))
         return len(new), len(gone)
+
+    def _entries_under_root(self, skip: set[str] = frozenset()) -> list[SessionEntry]:
+        """Entries of the session folders directly under the root, except those named in
+        ``skip``; a folder that cannot be read is logged and left out (one, not all)."""
+        entries = []
+        for sub in sorted(p for p in self.root.iterdir() if p.is_dir()):
+            if sub.name in skip or not (sub / SESSION_JSON).is_file():
+                continue
+            try:
+                entries.append(self._entry(sub))
+            except (SessionError, ValueError, TypeError) as e:
+                logger.warning("not indexed: %s: %s", sub, e)
+        return entries
 
     # ------------------------------------------------------------------ reading
     def list(self, *, case_id: str | None = None, status: str | None = None,
