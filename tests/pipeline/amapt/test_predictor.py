@@ -20,7 +20,7 @@ from app.pipeline.amapt.predictor import (
     token_attention_map,
     unturn_camera_vectors,
 )
-from app.pipeline.perception import AirwayPrediction, Perceiver, steering_angles
+from app.pipeline.perception import AirwayPrediction, Perceiver
 from app.pipeline.render import CameraModel
 
 
@@ -85,7 +85,9 @@ def test_airways_the_plan_has_not_are_reported_invisible(model_file):
 
 def test_pitch_yaw_toward_an_airway(predictor):
     pred = predictor.predict(_frame(), 0.0, 0)
-    assert pitch_yaw_to(pred, 3) == steering_angles(pred.reference_cam_mm[3])
+    x, y, z = pred.reference_cam_mm[3]  # the network's own point for airway 3, by hand
+    z = max(z, 1e-6)  # a point at or behind the camera plane aims along its side
+    assert pitch_yaw_to(pred, 3) == pytest.approx((-math.atan2(y, z), math.atan2(x, z)))
     known = AirwayPrediction(0.0, 0, np.ones(2), np.zeros(2),
                              np.array([[10.0, 0.0, 10.0], [0.0, 10.0, 10.0]]), np.zeros((2, 3)))
     pitch, yaw = pitch_yaw_to(known, 0)  # right of centre: yaw +45 deg
