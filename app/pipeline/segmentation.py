@@ -22,8 +22,9 @@ Two stages, every limit in mm, mm² or mm³ so that the result does not depend o
    kept volume (the parenchyma as a whole starts to percolate) or at ``stop_hu``.
 4. **Boundary**: the partial-volume rim (voxels within ``refine_mm`` below ``refine_hu``) is added
    next to thick bright walls only (a local maximum above ``refine_wall_hu`` nearby), so thin
-   distal bronchi do not get a shell of parenchyma; enclosed holes are filled and only the
-   component holding the seed is kept.
+   distal bronchi do not get a shell of parenchyma; the wall of a tube inside the airway (an
+   endotracheal tube or a stent: a ring in cross-section, see :func:`_tube_walls`) is counted
+   as lumen, enclosed holes are filled and only the component holding the seed is kept.
 
 All work after the trachea search is done inside the box of the air connected to the seed, so
 the field of view outside the chest costs nothing.
@@ -493,6 +494,12 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
         reach = 2 * np.ceil(2.0 / ct.spacing_mm).astype(int) + 1  # 2 mm either side
         wall = ndi.maximum_filter(g, size=tuple(int(n) for n in reach))
         mask_b |= rim & (g < cfg.refine_hu) & (wall > cfg.refine_wall_hu)
+    walls = _tube_walls(mask_b)
+    if walls.any():
+        mask_b |= walls
+        notes.append(f"{walls.sum() * voxel_mm3 / 1e3:.2f} cm³ of a tube wall inside the airway "
+                     "counted as lumen (an endotracheal tube or a stent?): the centerline "
+                     "follows the airway, not the tube's wall")
     mask_b = ndi.binary_fill_holes(mask_b)
     lab, _ = ndi.label(mask_b, structure=_FULL)
     mask_b = lab == lab[vb]
@@ -507,6 +514,44 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
         log.info("airway segmentation: %s", note)
     report(1.0, "done")
     return AirwaySegmentation(mask, seed, best_t, volume, tuple(notes))
+
+
+def _tube_walls(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Voxels of a tube's wall standing inside the airway lumen (endotracheal tube, stent).
+
+    A tube in the trachea leaves air inside it and air around it, and between them a ring of
+    wall that the region growing leaves out. The ring reaches the edge of the field of view (or
+    the mouth), so a 3-D hole filling does not close it, and the mask's skeleton then runs
+    round the tube in loops. In a cross-section the air around the tube is a piece of mask that
+    encloses another piece, the air inside it. A tree of airways never makes one (a bronchus
+    would have to wind round another), while two branches touching in a section make a hole
+    with nothing inside, which is left open. Pieces are 4-connected, so the two airs still
+    count as two where a thin wall lets them touch at a corner. Sections along each of the
+    three grid axes are searched, so that the part of a tube bending toward the mouth is found
+    too.
+    """
+    walls = np.zeros(mask.shape, dtype=bool)
+    for axis in range(3):
+        for s in range(mask.shape[axis]):
+            sec = np.take(mask, s, axis=axis)
+            if not sec.any():
+                continue
+            holes = ndi.binary_fill_holes(sec) & ~sec
+            if not holes.any():
+                continue
+            lab, _ = ndi.label(sec)  # 4-connected pieces
+            found = np.zeros(sec.shape, dtype=bool)
+            for c, box in enumerate(ndi.find_objects(lab), start=1):
+                if box is None or not holes[box].any():
+                    continue
+                inside = ndi.binary_fill_holes(lab[box] == c) & (lab[box] != c)
+                if (inside & sec[box]).any():
+                    found[box] |= inside & ~sec[box]
+            if found.any():
+                idx: list[slice | int] = [slice(None)] * 3
+                idx[axis] = s
+                walls[tuple(idx)] |= found
+    return walls
 
 
 def _grow_with_leak_control(g: NDArray, seed_mask: NDArray[np.bool_], spacing_mm: NDArray,

@@ -69,6 +69,35 @@ def test_a_field_of_view_that_cuts_the_trachea_short_keeps_it_the_root(phantom, 
     assert short.tree.by_name("Trachea").id == 0 and {"RMB", "LMB"} <= set(short.tree.names)
 
 
+def _with_tube(ct: CTVolume, trachea: np.ndarray, tip_above_carina_mm: float) -> CTVolume:
+    """The CT with an endotracheal tube down the trachea: a wall of 1.5 mm at +150 HU, air
+    inside and air between it and the trachea's wall, from the top of the volume down to
+    ``tip_above_carina_mm`` above the carina."""
+    i, j, k = np.indices(ct.shape).reshape(3, -1)
+    xyz = ct.ijk_to_ct(np.stack([i, j, k], axis=1))
+    up = np.argsort(trachea[:, 2])
+    cx = np.interp(xyz[:, 2], trachea[up, 2], trachea[up, 0])
+    cy = np.interp(xyz[:, 2], trachea[up, 2], trachea[up, 1])
+    r = np.hypot(xyz[:, 0] - cx, xyz[:, 1] - cy)
+    down_to = xyz[:, 2] > trachea[:, 2].min() + tip_above_carina_mm
+    hu = np.asarray(ct.hu, dtype=np.int16).copy().reshape(-1)
+    hu[down_to & (r < 4.0)] = -1000
+    hu[down_to & (r >= 4.0) & (r < 5.5)] = 150
+    return CTVolume(hu.reshape(ct.shape), ct.ct_T_ijk, ct.info)
+
+
+def test_an_endotracheal_tube_gives_the_tree_without_it(phantom, plan):
+    # air inside the tube and around it, the wall between them: the wall is counted as lumen
+    # so that the trachea is one tube to the carina, not a skeleton looping round the wall
+    assert not any("tube wall" in n for n in plan.notes)
+    carina = plan.tree[0].points[-1]
+    tubed = make_plan(_with_tube(phantom.ct, phantom.tree[0].points, 30.0))
+    assert np.linalg.norm(tubed.tree[0].points[-1] - carina) < 3.0
+    assert set(tubed.tree.names) == set(plan.tree.names)
+    assert abs(len(tubed.tree) - len(plan.tree)) <= 2
+    assert any("tube wall" in n for n in tubed.notes)
+
+
 def test_save_and_load_round_trip(plan, tmp_path):
     out = save_plan(plan, tmp_path / "plan")
     back = load_plan(out)

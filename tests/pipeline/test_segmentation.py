@@ -12,6 +12,7 @@ from app.pipeline.segmentation import (
     AirwaySegmentation,
     SegmentationConfig,
     SegmentationError,
+    _tube_walls,
     find_trachea_seed,
     segment_airways,
 )
@@ -169,6 +170,22 @@ def test_rounding_noise_in_the_affine_gives_the_same_mask(phantom, seg):
     m[:3, 2] = m[:3, 2] * (1 - 4e-16) + np.array([6e-17, -3e-16, 0.0])
     again = segment_airways(CTVolume(phantom.ct.hu, m, phantom.ct.info))
     np.testing.assert_array_equal(again.mask, seg.mask)
+
+
+def test_only_a_ring_round_air_counts_as_a_tube_wall():
+    # cross-sections: air round a tube with air inside it (the wall between is counted as
+    # lumen), and a hole with nothing inside (two branches touching: left open)
+    yy, xx = np.mgrid[-12:13, -12:13]
+    r = np.hypot(yy, xx)
+    tube = (r < 4) | ((r >= 6) & (r < 9))
+    touching = (r >= 3) & (r < 6)
+    mask = np.zeros((25, 25, 12), dtype=bool)
+    mask[:, :, :6] = tube[:, :, None]
+    mask[:, :, 6:] = touching[:, :, None]
+    walls = _tube_walls(mask)
+    assert np.array_equal(walls[:, :, 0], (r >= 4) & (r < 6))
+    assert walls[:, :, :6].sum() == 6 * ((r >= 4) & (r < 6)).sum()
+    assert not walls[:, :, 6:].any()
 
 
 def test_oblique_volume_is_refused():
