@@ -221,7 +221,7 @@ class Workflow:
         self._tip_T_cam = np.eye(4)
         self._outcome: tuple[str, str | None, dict] | None = None
         self._reference: tuple[Any, Any] | None = None
-        self.review = Review(self.index, self._report_reference)
+        self.review = Review(self.index, self._report_reference, self._plan_id)
         self._slices: tuple[Any, str, tuple[SlicePlane, ...]] | None = None
 
     # ------------------------------------------------------------------ state plumbing
@@ -441,6 +441,11 @@ class Workflow:
         """The current plan (None before planning)."""
         return self._plan
 
+    def _plan_id(self) -> str | None:
+        """The id sessions record for the CT planned now (its SeriesInstanceUID), or None."""
+        plan = self._plan
+        return None if plan is None else plan.ct_info.series_instance_uid or None
+
     def _report_reference(self) -> tuple[Any, str | None]:
         """The centerline that path errors are measured against (the phantom's truth when the
         CT is a phantom, else the plan's tree) and the plan id of its CT; (None, None) before
@@ -455,7 +460,7 @@ class Workflow:
             folder = find_phantom_truth(plan)
             tree = load_phantom_truth(folder).tree if folder is not None else plan.tree
             self._reference = (plan, tree)
-        return self._reference[1], plan.ct_info.series_instance_uid or None
+        return self._reference[1], self._plan_id()
 
     @property
     def route(self) -> Any:

@@ -4,7 +4,8 @@
 compares two sessions side by side (:func:`app.sessions.report.side_by_side`), builds the
 HTML report of a selection (:mod:`app.sessions.report`; written atomically under
 ``<sessions root>/reports/`` and returned for download), and, for the replay, finds the
-recorded prediction of the frame shown at a time (:func:`prediction_at`).
+recorded prediction of the frame shown at a time (:func:`prediction_at`) and the frame its EM
+trajectory is drawn in (:meth:`Review.replay_frame`).
 
 The path traversal error needs a reference centerline; ``reference()`` gives the current
 one (the phantom's truth when the CT is a phantom, else the plan) and the plan id of the CT it
@@ -14,17 +15,20 @@ belongs to, so that only that CT's sessions are measured against it.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime
 
 import numpy as np
+from numpy.typing import NDArray
 
 from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.atomic import write_bytes_atomic
+from app.pipeline.transforms import check_transform
 from app.sessions import PredictionRecord, Session, SessionEntry, SessionIndex, load_session
 from app.sessions.report import build_report, report_html, session_figures, side_by_side
 from app.workflow_export import ExportFile
 
-__all__ = ["REPORTS_FOLDER", "Reference", "Review", "prediction_at"]
+__all__ = ["REPORTS_FOLDER", "Reference", "Review", "ReplayFrame", "prediction_at"]
 
 #: Folder (under the sessions root) where reports are kept.
 REPORTS_FOLDER = "reports"
@@ -34,6 +38,19 @@ Reference = Callable[[], tuple[AirwayTree | None, str | None]]
 
 def _no_reference() -> tuple[AirwayTree | None, str | None]:
     return None, None
+
+
+def _no_plan() -> str | None:
+    return None
+
+
+@dataclass(frozen=True)
+class ReplayFrame:
+    """Where a replayed trajectory is drawn: ``ct_T_em`` maps the session's EM samples into
+    the loaded CT (None: drawn as recorded, in the tracker's frame) and ``note`` says why."""
+
+    ct_T_em: NDArray[np.float64] | None
+    note: str
 
 
 def prediction_at(session: Session, t_s: float, frame_index: int | None = None
@@ -55,9 +72,37 @@ def prediction_at(session: Session, t_s: float, frame_index: int | None = None
 class Review:
     """See the module docstring."""
 
-    def __init__(self, index: SessionIndex, reference: Reference = _no_reference) -> None:
+    def __init__(self, index: SessionIndex, reference: Reference = _no_reference,
+                 plan_id: Callable[[], str | None] = _no_plan) -> None:
         self.index = index
         self.reference = reference
+        self.plan_id = plan_id
+
+    def replay_frame(self, session: Session) -> ReplayFrame:
+        """The frame to draw ``session``'s trajectory in: the loaded CT, through the
+        registration accepted in that session, when the session was recorded on the CT now
+        loaded (its ``plan_id``); the tracker's own frame otherwise (no accepted registration,
+        another CT or none, or a damaged transform), so that a trajectory is never drawn over
+        an airway it was not registered to."""
+        reg = session.results.get("registration") or {}
+        if not reg.get("accepted") or "ct_T_em" not in reg:
+            return ReplayFrame(None, "no registration was accepted in this session: the "
+                               "trajectory is drawn as recorded, in the tracker's frame")
+        current = self.plan_id()
+        recorded = session.meta.get("plan_id")
+        if current is None or recorded is None or recorded != current:
+            where = "no CT is planned" if current is None else "the CT loaded is another one"
+            return ReplayFrame(None, f"{where} (the session's plan {recorded or 'unknown'}): "
+                               "the trajectory is drawn as recorded, in the tracker's frame")
+        try:
+            ct_T_em = check_transform(np.asarray(reg["ct_T_em"], dtype=np.float64), "ct_T_em")
+        except (TypeError, ValueError) as e:
+            return ReplayFrame(None, f"the session's registration is damaged ({e}): the "
+                               "trajectory is drawn as recorded, in the tracker's frame")
+        rms = reg.get("rms_mm")
+        rms_text = f" (RMS {rms:.2f} mm)" if isinstance(rms, (int, float)) else ""
+        return ReplayFrame(ct_T_em, "the trajectory is mapped into the loaded CT by the "
+                           f"registration accepted in this session{rms_text}")
 
     def entries(self, limit: int = 20) -> list[SessionEntry]:
         """The newest indexed sessions, newest first."""

@@ -703,6 +703,17 @@ def test_review_compares_and_reports_recorded_sessions(tmp_path, phantom_dir, fa
         wf.review.report([ids[0]], compare_two=True)
     with wf.review.open(ids[0]) as s:
         assert prediction_at(s, 1e9) is None  # the scripted survey records no predictions
+        # recorded on the CT loaded now, registration accepted: replayed over the airway
+        frame = wf.review.replay_frame(s)
+        np.testing.assert_allclose(frame.ct_T_em, s.results["registration"]["ct_T_em"])
+        assert "mapped into the loaded CT" in frame.note
+        s.results["registration"]["ct_T_em"][0][0] = 2.0  # damaged on disk: not a rotation
+        assert wf.review.replay_frame(s).ct_T_em is None
+        assert "damaged" in wf.review.replay_frame(s).note
+    wf.review.plan_id = lambda: "1.2.826.0.another-ct"
+    with wf.review.open(ids[0]) as s:  # another CT loaded: as recorded, never over its airway
+        frame = wf.review.replay_frame(s)
+        assert frame.ct_T_em is None and "another" in frame.note
 
 
 def test_the_workstation_indexes_sessions_recorded_without_it(tmp_path, phantom_dir):
@@ -714,11 +725,14 @@ def test_the_workstation_indexes_sessions_recorded_without_it(tmp_path, phantom_
 
 
 def test_prediction_at_matches_the_frame_else_the_time(tmp_path):
-    from app.workflow_review import prediction_at
+    from app.workflow_review import Review, prediction_at
     from tests.sessions.synthetic import record_synthetic
 
     record_synthetic(tmp_path / "s")
     with load_session(tmp_path / "s") as s:
+        review = Review(SessionIndex(tmp_path), plan_id=lambda: s.meta.get("plan_id") or "x")
+        frame = review.replay_frame(s)  # no registration accepted in it: the tracker's frame
+        assert frame.ct_T_em is None and "no registration was accepted" in frame.note
         assert prediction_at(s, 0.0) is None  # before the first (t0 = 100 s)
         assert prediction_at(s, 100.5).frame_index == 15  # 30 Hz: the last at or before
         assert prediction_at(s, 0.0, frame_index=7).frame_index == 7

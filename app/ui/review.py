@@ -3,7 +3,10 @@
 The list comes from the session index (date, case, outcome, target error, RMS, completion
 time). *Open* loads session A; the timeline slider then shows the recorded frame at that
 time with the prediction recorded for it drawn over it (reference points, target in yellow)
-and the EM trajectory up to it in 3D (tracker frame). *Compare* puts A and B side by side;
+and the EM trajectory up to it in this browser's 3D view: mapped into the CT by the
+registration accepted in that session when it was recorded on the CT loaded now, else as
+recorded in the tracker's frame (:meth:`app.workflow_review.Review.replay_frame`; the panel
+says which). *Compare* puts A and B side by side;
 the report buttons download the HTML report (A vs B, or every listed session) built by
 :class:`app.workflow_review.Review`.
 """
@@ -17,9 +20,10 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.pipeline.transforms import transform_points
 from app.sessions import PredictionRecord, Session
 from app.ui._frames import caption, placeholder, with_reference_points
-from app.workflow_review import Review, prediction_at
+from app.workflow_review import ReplayFrame, Review, prediction_at
 
 __all__ = ["ReviewPanel", "sessions_table"]
 
@@ -71,6 +75,7 @@ class ReviewPanel:
         self.show_trajectory = show_trajectory
         self.names = names
         self.session: Session | None = None
+        self._points: Any = None  # the open session's EM positions in the frame drawn in
         gui = client.gui
         self.table = gui.add_markdown("")
         self.pick = gui.add_dropdown("Session A", ("-",))
@@ -120,6 +125,9 @@ class ReviewPanel:
         if self.session is not None:
             self.session.close()
         s = self.session = self.review.open(sid)
+        frame: ReplayFrame = self.review.replay_frame(s)
+        pts = s.em.position_mm
+        self._points = pts if frame.ct_T_em is None else transform_points(frame.ct_T_em, pts)
         t = s.em.t_s
         t0 = float(t[0]) if len(t) else 0.0
         t1 = float(t[-1]) if len(t) else 1.0
@@ -131,7 +139,7 @@ class ReviewPanel:
         self.info.content = (
             f"**{sid}**: status {s.status}, outcome {summary.get('outcome', '-')}; "
             f"{len(s.em)} EM samples, {len(s.frames)} frames, {len(s.predictions)} "
-            f"predictions; RMS {_num(reg.get('rms_mm'))} mm{notes}")
+            f"predictions; RMS {_num(reg.get('rms_mm'))} mm. 3D (purple): {frame.note}{notes}")
         self.seek()
 
     def compare(self) -> None:
@@ -149,7 +157,7 @@ class ReviewPanel:
             return
         t = float(self.time.value)
         upto = int(np.searchsorted(s.em.t_s, t, side="right"))
-        self.show_trajectory(s.em.position_mm, upto)
+        self.show_trajectory(self._points, upto)
         frame = s.frame_at(t) if len(s.frames) else None
         names = self.names()
         pred = prediction_at(s, t, None if frame is None else frame.index)

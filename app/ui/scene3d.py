@@ -159,8 +159,9 @@ class SceneView:
             self._tip.wxyz, self._tip.position, self._tip.visible = (w, x, y, z), position, True
 
     def show_review(self, points_em: NDArray | None, upto: int, scene=None) -> None:
-        """A replayed session's trajectory up to sample ``upto`` (purple, tracker frame), in
-        ``scene``: the replaying browser's own (``client.scene``), else the shared one."""
+        """A replayed session's trajectory up to sample ``upto`` (purple; in the CT or the
+        tracker frame as the Review panel chose), in ``scene``: the replaying browser's own
+        (``client.scene``), else the shared one."""
         scene = scene if scene is not None else self.server.scene
         if points_em is None or upto <= 0:
             scene.remove_by_name("/review")

@@ -97,7 +97,9 @@ LEGEND_3D = (
     "lies against the airway means nothing before registration; *green* once registered, "
     "mapped into the CT; "
     "DA-ICP points green (0 mm) to red (5 mm or more). *Purple*: a session this browser "
-    "replays in the Review tab, as recorded (tracker frame); other browsers do not see it."
+    "replays in the Review tab, mapped into the CT by the registration accepted in it when it "
+    "was recorded on the CT loaded now, else as recorded (tracker frame; the Review tab says "
+    "which); other browsers do not see it."
 )
 
 class WorkstationApp:

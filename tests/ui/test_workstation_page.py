@@ -284,6 +284,7 @@ def test_review_a_recorded_session_and_download_its_report(page, app, tmp_path):
     page.locator("td", has_text="phantom-seed0").first.wait_for()
     page.get_by_role("button", name="Open session").first.click()
     text(page, "predictions; RMS")
+    text(page, "mapped into the loaded CT")  # accepted above, on this CT: over the airway
     slider = page.get_by_role("slider").last
     slider.focus()
     for _ in range(20):
