@@ -1,7 +1,10 @@
 """Write files and folders so that a crash never leaves them half-written.
 
 Files go through a temporary file in the same folder and ``os.replace``; folders are built
-under a temporary sibling name and renamed into place. Both end with the permissions a plain
+under a temporary sibling name and renamed into place. Temporary names carry the writer's
+process id (``.NAME.PID-XXXXXXXX.tmp``, ``.NAME.PID-XXXXXXXX.partial``), so that what a killed
+process left behind can be told from what a running one is writing
+(:func:`remove_stale_temporaries`). Both end with the permissions a plain
 ``open`` or ``mkdir`` would give them under the process's umask (the temporary names are
 private while they are written), so saved sessions and results stay readable by the
 engineers who review them.
@@ -11,16 +14,21 @@ from __future__ import annotations
 
 import glob
 import json
+import logging
 import math
 import os
+import re
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_dir", "restore_interrupted", "write_bytes_atomic", "write_json_atomic",
-           "write_text_atomic"]
+__all__ = ["atomic_dir", "remove_stale_temporaries", "restore_interrupted",
+           "write_bytes_atomic", "write_json_atomic", "write_text_atomic"]
+
+log = logging.getLogger(__name__)
 
 # The umask, read once at import (setting it is the only way to read it, and doing that later,
 # with the server's threads running, could let another thread create a file meanwhile).
@@ -34,7 +42,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file in the same folder."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.{os.getpid()}-", suffix=".tmp", dir=p.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -82,6 +90,46 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+_TEMPORARY = re.compile(r"^\..+\.(\d+)-[^.]+\.(tmp|partial)$")
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, *, min_age_s: float = 600.0) -> int:
+    """Remove the temporary files and folders that writers killed mid-write left in
+    ``folder`` (a training checkpoint's can be 150 MB); returns the bytes freed.
+
+    Only this module's temporary names are touched, and only those whose process is no
+    longer running and that were last written ``min_age_s`` or more ago (a writer on another
+    machine sharing the folder has a process id that means nothing here). A good file is never
+    removed: a temporary name was never renamed into place.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        return 0
+    freed = 0
+    now = time.time()
+    for entry in root.iterdir():
+        m = _TEMPORARY.match(entry.name)
+        if m is None or _pid_alive(int(m.group(1))):
+            continue
+        try:
+            st = entry.lstat()
+            if now - st.st_mtime < min_age_s:
+                continue
+            if m.group(2) == "tmp" and entry.is_file():
+                entry.unlink()
+                freed += st.st_size
+            elif m.group(2) == "partial" and entry.is_dir() and not entry.is_symlink():
+                size = sum(f.stat().st_size for f in entry.rglob("*") if f.is_file())
+                shutil.rmtree(entry)
+                freed += size
+        except OSError:  # gone meanwhile, or not ours to remove: left as it is
+            continue
+    if freed:
+        log.info("removed %.1f MB of temporary files that interrupted writes left in %s",
+                 freed / 1e6, root)
+    return freed
+
+
 def restore_interrupted(path: str | os.PathLike) -> bool:
     """Put back a folder that an overwrite by :func:`atomic_dir` had moved aside when its
     process died between its two renames (``path`` missing, ``.NAME.old-PID`` beside it).
@@ -113,10 +161,12 @@ def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[
     """
     final = Path(path)
     restore_interrupted(final)
+    remove_stale_temporaries(final.parent)
     if final.exists() and not overwrite:
         raise FileExistsError(f"{final} already exists")
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.{os.getpid()}-", suffix=".partial",
+                                dir=final.parent))
     old: Path | None = None
     try:
         yield tmp

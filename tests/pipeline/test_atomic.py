@@ -4,10 +4,19 @@ from __future__ import annotations
 
 import os
 import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
-from app.pipeline.atomic import atomic_dir, write_bytes_atomic, write_json_atomic
+from app.pipeline.atomic import (
+    atomic_dir,
+    remove_stale_temporaries,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 
 
 def _mode(path) -> int:
@@ -117,3 +126,29 @@ def test_a_failed_second_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert (target / "tree.json").read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["plan"]
+
+
+def test_temporaries_of_killed_writers_are_removed_and_nothing_else(tmp_path):
+    # a writer killed mid-write (before its rename) leaves its temporary file behind
+    code = ("import os, sys; from app.pipeline.atomic import write_bytes_atomic; "
+            "os.fsync = lambda fd: os._exit(9); write_bytes_atomic(sys.argv[1], b'x' * 1000)")
+    assert subprocess.run([sys.executable, "-c", code, str(tmp_path / "checkpoint.pt")],
+                          cwd=Path(__file__).resolve().parents[2]).returncode == 9
+    (left,) = tmp_path.glob(".checkpoint.pt.*.tmp")
+    dead_pid = left.name.split(".")[3].split("-")[0]
+    folder = tmp_path / f".plan.{dead_pid}-abcd1234.partial"  # a folder being built
+    folder.mkdir()
+    (folder / "mask.nrrd").write_bytes(b"m" * 500)
+    recent = tmp_path / f".session.json.{dead_pid}-recent00.tmp"  # perhaps another machine's
+    recent.write_bytes(b"r")
+    running = tmp_path / f".model.pt.{os.getpid()}-live0000.tmp"  # this process is writing it
+    running.write_bytes(b"l")
+    (tmp_path / "checkpoint.pt").write_bytes(b"good")
+    (tmp_path / ".notes.tmp").write_bytes(b"someone else's")
+    old = time.time() - 3600
+    for p in (left, folder, running):
+        os.utime(p, (old, old))
+    assert remove_stale_temporaries(tmp_path) == 1500
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [recent.name, running.name, "checkpoint.pt", ".notes.tmp"])
+    assert remove_stale_temporaries(tmp_path / "missing") == 0

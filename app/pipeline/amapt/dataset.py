@@ -92,7 +92,7 @@ from app.pipeline.amapt._dataset_shape import (
 )
 from app.pipeline.amapt._dataset_tubes import TubeConfig, draw_tube_mesh, tree_cones
 from app.pipeline.amapt.given_poses import GivenPoses, jitter_pose
-from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
+from app.pipeline.atomic import remove_stale_temporaries, write_bytes_atomic, write_json_atomic
 from app.pipeline.render import CameraModel, EndoscopeRenderer, label_faces_by_branch
 from app.pipeline.surface import smooth_surface
 
@@ -527,6 +527,7 @@ def generate_dataset(scene: LumenScene, out_dir: str | os.PathLike, n_frames: in
     if int(seed) < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     out = Path(out_dir)
+    remove_stale_temporaries(out)  # a shard's, from a run killed while writing it
     report = progress or (lambda f, m: None)
     if resume and overwrite:
         raise ValueError("resume or overwrite, not both: resume continues the frames there, "

@@ -79,7 +79,7 @@ from app.pipeline.amapt.model import (
 )
 from app.pipeline.amapt.quantize import calibrate_model_file, int8_engine
 from app.pipeline.amapt.tree_match import tree_signature
-from app.pipeline.atomic import write_bytes_atomic, write_json_atomic
+from app.pipeline.atomic import remove_stale_temporaries, write_bytes_atomic, write_json_atomic
 
 __all__ = [
     "CheckpointError",
@@ -480,6 +480,7 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
     """
     t_start = clock()
     out = Path(out_dir)
+    remove_stale_temporaries(out)  # e.g. a checkpoint's, from a run killed while saving
     ckpt_path = out / CHECKPOINT
     if ckpt_path.exists() and not resume:
         raise FileExistsError(f"{ckpt_path} exists: resume the run or choose another folder")
