@@ -673,6 +673,14 @@ def _require(cond: bool, where: Path, what: str) -> None:
         raise DatasetError(f"{where}: {what}")
 
 
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def open_dataset(path: str | os.PathLike) -> AmaptDataset:
     """Open a dataset folder after validating its manifest and the presence of its shards.
 
@@ -694,17 +702,27 @@ def open_dataset(path: str | os.PathLike) -> AmaptDataset:
                 "shards", "plan"):
         _require(key in m, mpath, f"field {key!r} is missing")
     cam = m["camera"]
-    _require(isinstance(cam, dict) and all(isinstance(cam.get(k), (int, float))
-                                           for k in ("width", "height", "fov_deg")),
-             mpath, "field 'camera' needs width, height and fov_deg")
+    _require(isinstance(cam, dict) and all(_is_int(cam.get(k)) and cam[k] >= 2
+                                           for k in ("width", "height"))
+             and _is_number(cam.get("fov_deg")) and 0 < cam["fov_deg"] < 180,
+             mpath, "field 'camera' needs width and height (integers >= 2) and fov_deg "
+             "(0-180 degrees)")
     a = m["max_airways"]
-    _require(isinstance(a, int) and a >= 1, mpath, "field 'max_airways' must be a positive int")
-    _require(isinstance(m["branch_exists"], list) and len(m["branch_exists"]) == a, mpath,
+    _require(_is_int(a) and a >= 1, mpath, "field 'max_airways' must be a positive int")
+    _require(_is_int(m["n_frames"]) and m["n_frames"] >= 0, mpath,
+             "field 'n_frames' must be an int >= 0")
+    _require(isinstance(m["branch_exists"], list) and len(m["branch_exists"]) == a
+             and all(isinstance(b, bool) for b in m["branch_exists"]), mpath,
              f"field 'branch_exists' must list {a} booleans")
+    plan = m["plan"]
+    _require(isinstance(plan, dict) and isinstance(plan.get("tree_sha256", ""), str)
+             and isinstance(plan.get("path", ""), str), mpath,
+             "field 'plan' must be an object (path, tree_sha256)")
+    _require(isinstance(m["shards"], list), mpath, "field 'shards' must be a list")
     total = 0
     for i, e in enumerate(m["shards"]):
         ok = (isinstance(e, dict) and isinstance(e.get("file"), str)
-              and _SHARD_RE.match(e["file"]) is not None and isinstance(e.get("n_frames"), int)
+              and _SHARD_RE.match(e["file"]) is not None and _is_int(e.get("n_frames"))
               and e["n_frames"] >= 1 and e.get("first_frame") == total
               and isinstance(e.get("sha256"), str) and len(e["sha256"]) == 64)
         _require(ok, mpath, f"shards[{i}] is malformed (file, first_frame, n_frames, sha256)")

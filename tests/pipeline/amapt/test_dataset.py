@@ -364,6 +364,13 @@ def test_damaged_manifests_are_refused(bifurcation, tmp_path):
     path.write_text(json.dumps({**good, "n_frames": 7}))
     with pytest.raises(DatasetError, match="n_frames 7"):
         open_dataset(tmp_path / "ds")
+    for field, value in (("plan", "synthetic"), ("shards", 3), ("n_frames", "2"),
+                         ("camera", {**good["camera"], "width": 1}),
+                         ("camera", {**good["camera"], "fov_deg": True}),
+                         ("branch_exists", [1] * good["max_airways"])):
+        path.write_text(json.dumps({**good, field: value}))  # the wrong type: named, not a crash
+        with pytest.raises(DatasetError, match=f"field '{field}'"):
+            open_dataset(tmp_path / "ds")
     path.write_text(json.dumps(good))
     (tmp_path / "ds" / "shard_00000.npz").unlink()
     with pytest.raises(DatasetError, match="shard_00000.npz"):
