@@ -384,6 +384,23 @@ def cmd_train(args: argparse.Namespace) -> int:
         tree_path = next((p for p in (src / "tree.json", src / "truth" / "tree.json")
                           if str(src) and p.is_file()), None)
     tree = AirwayTree.load(tree_path) if tree_path else None
+    if args.tree is None and tree is not None:
+        from app.pipeline.amapt.dataset import tree_sha256
+
+        if tree_sha256(tree) != ds.manifest.get("plan", {}).get("tree_sha256"):
+            print(f"note: {tree_path} is no longer the data set's airway tree (planned again?): "
+                  "validation covers all airways", file=sys.stderr)
+            tree = None
+    if args.init is not None:
+        from app.pipeline.amapt.model import read_model_tree
+
+        init_tree = read_model_tree(args.init)
+        sha = ds.manifest.get("plan", {}).get("tree_sha256")
+        if init_tree is not None and isinstance(sha, str) and init_tree["tree_sha256"] != sha:
+            print(f"note: {args.init} was trained on another airway tree: its backbone and "
+                  "attention carry over, while its per-airway heads, which stand for that "
+                  "tree's airway ids, are relearned for this data set's (a longer run than a "
+                  "fine-tune on the same plan)", file=sys.stderr)
     config = TrainConfig(
         epochs=args.epochs, batch_size=args.batch, lr=args.lr, backbone=args.backbone,
         image_size=(args.size, args.size), kl=not args.no_kl, seed=args.seed, half=args.half,

@@ -470,7 +470,9 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
           clock: Callable[[], float] = time.monotonic) -> TrainResult:
     """Train a new AMAPT model on ``dataset`` (or resume one) and write it into ``out_dir``.
 
-    ``tree`` (the data set's airway tree) restricts the validation metrics to generations 0-3.
+    ``tree`` (the data set's airway tree) restricts the validation metrics to generations 0-3;
+    a tree other than the one the data set's manifest names is refused (``ValueError``): its
+    generations would be read for another plan's airway ids.
     ``progress(fraction, message)`` is called after every step (rank 0 only); raising from it
     stops the run (the last checkpoint stays). ``clock`` measures ``time_budget_s``.
     Raises ``FileExistsError`` when ``out_dir`` holds a checkpoint and ``resume`` is False, or
@@ -479,6 +481,11 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
     the checkpoint belongs to another run.
     """
     t_start = clock()
+    sha = dataset.manifest.get("plan", {}).get("tree_sha256")
+    if tree is not None and isinstance(sha, str) and tree_signature(tree)["tree_sha256"] != sha:
+        raise ValueError("the airway tree given is not the one this data set was made from "
+                         f"({dataset.path}); its generations would be read for another plan's "
+                         "airway ids: give the data set's own tree.json, or none")
     out = Path(out_dir)
     remove_stale_temporaries(out)  # e.g. a checkpoint's, from a run killed while saving
     ckpt_path = out / CHECKPOINT

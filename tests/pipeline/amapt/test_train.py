@@ -13,7 +13,12 @@ import pytest
 import torch
 
 from app.pipeline.amapt.dataset import AppearanceConfig, DatasetConfig, generate_dataset
-from app.pipeline.amapt.model import load_model, read_int8_calibration, read_model_tree
+from app.pipeline.amapt.model import (
+    load_model,
+    read_int8_calibration,
+    read_model_tree,
+    save_model,
+)
 from app.pipeline.amapt.quantize import int8_engine
 from app.pipeline.amapt.train import (
     CheckpointError,
@@ -216,6 +221,27 @@ def test_the_cli_stops_at_max_steps(tiny, tmp_path, capsys):
     assert "4 steps, 1 epochs" in printed and "(max steps reached)" in printed
     assert [e["step"] for e in json.loads((out / "history.json").read_text())["epochs"]] == [3]
     assert (out / "model.pt").is_file()
+
+
+def test_another_plans_tree_is_refused_and_another_plans_start_is_noted(tiny, tmp_path,
+                                                                        capsys):
+    from app.cli import main
+
+    _, ds = tiny
+    other, _ = _scene([((0, 0, 0), (0, 0, 40))], [None], [4.0])  # not the data set's tree
+    with pytest.raises(ValueError, match="not the one this data set was made from"):
+        train(TrainConfig(epochs=1, **TINY), ds, tmp_path / "a", tree=other.tree)
+    assert not (tmp_path / "a").exists()
+    cli_net = {**TINY, "d_model": TrainConfig().d_model, "head_hidden": TrainConfig().head_hidden}
+    first = train(TrainConfig(epochs=1, kl=False, max_steps=1, **cli_net), ds, tmp_path / "b")
+    elsewhere = save_model(load_model(first.model_path), tmp_path / "elsewhere.pt",
+                           trained_on=tree_signature(other.tree))  # e.g. the shipped weights
+    for start, noted in ((first.model_path, False), (elsewhere, True)):
+        out = tmp_path / f"from_{start.stem}"
+        assert main(["train", str(ds.path), "--out", str(out), "--batch", "9", "--size", "64",
+                     "--no-kl", "--max-steps", "1", "--device", "cpu", "--quiet", "--init",
+                     str(start)]) == 0
+        assert ("was trained on another airway tree" in capsys.readouterr().err) is noted
 
 
 def test_the_cli_calibrates_a_model_for_int8(tiny, tmp_path, capsys):
