@@ -26,6 +26,7 @@ import networkx as nx
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
+from scipy.spatial import cKDTree
 from skimage.morphology import skeletonize
 
 from app.pipeline.airway_tree import AirwayTree, Branch, polyline_tangents, resample_polyline
@@ -180,9 +181,23 @@ def _smooth(points: NDArray, cfg: CenterlineConfig) -> NDArray[np.float64]:
     return resample_polyline(line + resid, cfg.point_step_mm)
 
 
+def _drop_openings(seg: _Seg, coords_mm: NDArray, radius: NDArray, openings: cKDTree,
+                   margin_mm: float) -> None:
+    """Remove the end branches that end at an opening to the outside (a stoma): there the
+    lumen does not end inside the body, it leaves it."""
+    for c in seg.children:
+        _drop_openings(c, coords_mm, radius, openings, margin_mm)
+    def leaves(c: _Seg) -> bool:
+        end = c.voxels[-1]
+        return not c.children and openings.query(coords_mm[end])[0] <= radius[end] + margin_mm
+    if seg.children:
+        seg.children = [c for c in seg.children if not leaves(c)] or seg.children[:1]
+
+
 def extract_centerline_tree(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *,
                             config: CenterlineConfig | None = None,
-                            progress: Progress | None = None) -> AirwayTree:
+                            progress: Progress | None = None,
+                            openings_ct: NDArray | None = None) -> AirwayTree:
     """The centerline tree of an airway mask (see the module docstring for the steps).
 
     Parameters
@@ -191,6 +206,10 @@ def extract_centerline_tree(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *,
         One connected airway tree on the CT grid.
     ct_T_ijk : (4, 4) float
         Voxel index -> LPS mm.
+    openings_ct : (M, 3) float, optional
+        Where the lumen leaves the body (a stoma, LPS mm): a branch ending there is not an
+        airway and is left out (see
+        :attr:`app.pipeline.segmentation.AirwaySegmentation.openings_ct`).
 
     Returns
     -------
@@ -238,6 +257,9 @@ def extract_centerline_tree(mask: NDArray[np.bool_], ct_T_ijk: NDArray, *,
         if ps:
             children_of.setdefault(ps[0], []).append(node)
     tree_root = _segments(children_of, root)
+    if openings_ct is not None and len(openings_ct):
+        _drop_openings(tree_root, coords_mm, radius, cKDTree(np.asarray(openings_ct)),
+                       2.0 * step)
     for _ in range(50):
         if not _prune(tree_root, coords_mm, radius, cfg):
             break

@@ -126,7 +126,8 @@ def make_plan(ct: CTVolume, *, config: PlanConfig | None = None,
     t = clock()
     try:
         raw_tree = extract_centerline_tree(seg.mask, ct.ct_T_ijk, config=cfg.centerline,
-                                           progress=stage("centerline", 0.5, 0.75))
+                                           progress=stage("centerline", 0.5, 0.75),
+                                           openings_ct=seg.openings_ct)
     except ValueError as e:
         raise PlanError(f"centerline extraction failed: {e}. Check the segmentation (seed "
                         "point, threshold) and plan again.") from e

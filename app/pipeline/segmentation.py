@@ -35,7 +35,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -62,6 +62,10 @@ _FULL = np.ones((3, 3, 3), dtype=bool)  # 26-connectivity
 
 class SegmentationError(ValueError):
     """The airways cannot be segmented (no trachea found, bad seed, unsupported geometry)."""
+
+
+class _FirstThresholdLeak(SegmentationError):
+    """The seed's air is already a large space at the first threshold (see ``first_max_mm3``)."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +126,10 @@ class SegmentationConfig:
         Distal stage: stop when one step's rejected volume exceeds this times the kept volume.
     seed_max_hu : float
         A seed whose smoothed HU is above this is not in air and is refused.
+    body_closing_mm : float
+        When the airways join a large air space at the first threshold, they are grown again
+        inside the body's outline, closed over this radius (a stoma or a tube through the skin
+        up to twice as wide is bridged).
     max_noise_hu : float
         Noise (:func:`estimate_noise_hu`) above which the image is refused as too noisy to
         segment automatically.
@@ -160,6 +168,7 @@ class SegmentationConfig:
     freeze_mm: float = 1.5
     stop_leak_ratio: float = 0.5
     seed_max_hu: float = -500.0
+    body_closing_mm: float = 12.0
     max_noise_hu: float = 150.0
     refine_mm: float = 0.8
     refine_hu: float = -600.0
@@ -197,6 +206,9 @@ class AirwaySegmentation:
         Lumen volume in mm³.
     notes : tuple of str
         What was decided on the way (for the log and the UI).
+    openings_ct : (M, 3) ndarray of float64
+        Where the lumen meets the air outside the body (LPS mm; a stoma), when it was grown
+        inside the body's outline; empty otherwise. The centerline does not end a branch there.
     """
 
     mask: NDArray[np.bool_]
@@ -204,6 +216,7 @@ class AirwaySegmentation:
     threshold_hu: float
     volume_mm3: float
     notes: tuple[str, ...]
+    openings_ct: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def _smooth(ct: CTVolume, sigma_mm: float) -> NDArray[np.float32]:
@@ -237,6 +250,36 @@ def _body_2d(sm2: NDArray, body_hu: float) -> NDArray[np.bool_]:
         return np.zeros(sm2.shape, dtype=bool)
     sizes = ndi.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
     return ndi.binary_fill_holes(lab == 1 + int(np.argmax(sizes)))
+
+
+def _inside_body(sm: NDArray, axis: int, spacing_mm: NDArray, cfg: SegmentationConfig
+                 ) -> NDArray[np.bool_]:
+    """The inside of the body's outline, axial slice by axial slice: the largest non-air
+    component, closed over ``body_closing_mm`` (so that a stoma or a tube through the skin
+    does not open the outline to the air outside), holes filled (lungs, airways). Worked out
+    at about 2 mm per pixel: an outline needs no more."""
+    plane = [a for a in range(3) if a != axis]
+    step = np.maximum(1, np.floor(2.0 / spacing_mm[plane]).astype(int))
+    px = spacing_mm[plane] * step
+    r = np.maximum(1, np.ceil(cfg.body_closing_mm / px).astype(int))
+    yy, xx = np.mgrid[-r[0]:r[0] + 1, -r[1]:r[1] + 1]
+    disk = (yy * px[0]) ** 2 + (xx * px[1]) ** 2 <= cfg.body_closing_mm ** 2
+    inside = np.zeros(sm.shape, dtype=bool)
+    for k in range(sm.shape[axis]):
+        sec = np.take(sm, k, axis=axis)
+        small = sec[::step[0], ::step[1]] > cfg.body_hu
+        lab, n = ndi.label(small)
+        if n == 0:
+            continue
+        sizes = ndi.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+        body = np.pad(lab == 1 + int(np.argmax(sizes)), ((r[0], r[0]), (r[1], r[1])))
+        body = ndi.binary_fill_holes(ndi.binary_closing(body, structure=disk))
+        body = body[r[0]:-r[0], r[1]:-r[1]]
+        full = np.repeat(np.repeat(body, step[0], axis=0), step[1], axis=1)
+        idx: list[slice | int] = [slice(None)] * 3
+        idx[axis] = k
+        inside[tuple(idx)] = full[:sec.shape[0], :sec.shape[1]]
+    return inside
 
 
 def _touches_border(comp: NDArray[np.bool_]) -> bool:
@@ -478,6 +521,7 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
     vb = tuple(int(x - b.start) for x, b in zip(v, box, strict=True))
     seed_mask = np.zeros(g.shape, dtype=bool)
     seed_mask[vb] = True
+    outside: NDArray[np.bool_] | None = None  # the outside of the body, when grown inside it
     if threshold_hu is not None:
         report(0.3, f"growing at {threshold_hu:g} HU")
         best_t = float(threshold_hu)
@@ -487,7 +531,30 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
         mask_b = _component(g < best_t, seed_mask)
         notes.append(f"threshold {best_t:g} HU given by the user (no leak control)")
     else:
-        best_t, mask_b = _grow_with_leak_control(g, seed_mask, ct.spacing_mm, cfg, notes, report)
+        first: list[str] = []
+        try:
+            best_t, mask_b = _grow_with_leak_control(g, seed_mask, ct.spacing_mm, cfg, first,
+                                                     report)
+            notes.extend(first)
+        except _FirstThresholdLeak as leak:  # air outside the body? then grow inside it only
+            report(0.3, "the airways join a large air space: growing inside the body only")
+            inside = _inside_body(grow_img, _axial_axis(ct, cfg.max_tilt_deg)[0],
+                                  ct.spacing_mm, cfg)[box]
+            if not inside[vb]:
+                raise
+            walled = np.where(inside, g, np.float32(3000.0))  # as dense as bone: no air
+            tried: list[str] = []
+            try:
+                best_t, mask_b = _grow_with_leak_control(walled, seed_mask, ct.spacing_mm, cfg,
+                                                         tried, report)
+            except _FirstThresholdLeak:
+                raise leak from None  # the large space is inside the body (emphysema)
+            notes.append("the airway air joins air outside the body (a tracheostomy, or a tube "
+                         "through the skin?): the airways were grown inside the body's outline "
+                         "only; check the trachea in the 3D view")
+            notes.extend(tried)
+            g = walled  # and the boundary refinement below stays inside it too
+            outside = ~inside
     report(0.9, "refining the boundary and filling holes")
     if cfg.refine_mm > 0:
         rim = ndi.binary_dilation(mask_b, structure=_ball(ct.spacing_mm, cfg.refine_mm))
@@ -505,6 +572,10 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
     mask_b = lab == lab[vb]
     mask = np.zeros(sm.shape, dtype=bool)
     mask[box] = mask_b
+    openings = np.zeros((0, 3))
+    if outside is not None:  # lumen voxels next to the outside: the stoma's mouth
+        at = np.argwhere(mask_b & ndi.binary_dilation(outside, structure=_FULL))
+        openings = ct.ijk_to_ct(at + np.array([b.start for b in box]))
     volume = float(mask.sum()) * voxel_mm3
     if volume > cfg.max_volume_mm3:
         notes.append(f"volume {volume / 1e3:.0f} cm³ over the {cfg.max_volume_mm3 / 1e3:.0f} cm³ "
@@ -513,7 +584,7 @@ def segment_airways(ct: CTVolume, *, config: SegmentationConfig | None = None,
     for note in notes:
         log.info("airway segmentation: %s", note)
     report(1.0, "done")
-    return AirwaySegmentation(mask, seed, best_t, volume, tuple(notes))
+    return AirwaySegmentation(mask, seed, best_t, volume, tuple(notes), openings)
 
 
 def _tube_walls(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -582,11 +653,12 @@ def _grow_with_leak_control(g: NDArray, seed_mask: NDArray[np.bool_], spacing_mm
         notes.append(f"central airways: no explosion up to {cfg.stop_hu:g} HU")
         return best_t, accepted
     if prev_vol == 0:  # the very first threshold already leaked: nothing to keep
-        raise SegmentationError(
+        raise _FirstThresholdLeak(
             f"the airway air joins a large air space already at {ts[0]:.0f} HU "
-            f"({vol / 1e3:.0f} cm³): air outside the body (a tracheostomy, a tube, the mouth or "
-            "nose in the field of view) or lung of very low density (emphysema) touching the "
-            "airways; give a lower threshold if the airways are darker than that lung")
+            f"({vol / 1e3:.0f} cm³), also inside the body's outline: lung of very low density "
+            "(emphysema) or a bulla touching the airways, or air outside the body through an "
+            "opening too wide to bridge (the mouth or nose in the field of view); give a lower "
+            "threshold if the airways are darker than that air")
     frozen = np.zeros(g.shape, dtype=bool)
     freeze = _ball(spacing_mm, cfg.freeze_mm)
 

@@ -98,6 +98,18 @@ def test_an_endotracheal_tube_gives_the_tree_without_it(phantom, plan):
     assert any("tube wall" in n for n in tubed.notes)
 
 
+def test_a_tracheostomy_plans_like_the_airway_without_its_stoma(phantom, plan):
+    from tests.pipeline.test_segmentation import _tracheostomy
+
+    stoma = make_plan(_tracheostomy(phantom)[0])  # refused before: the room's air joined in
+    assert any("air outside the body" in n for n in stoma.notes)
+    assert set(stoma.tree.names) == set(plan.tree.names)  # the stoma is not a bronchus
+    assert sum(b.parent_id == 0 for b in stoma.tree.branches) == 2
+    assert np.linalg.norm(stoma.tree[0].points[-1] - plan.tree[0].points[-1]) < 3.0
+    for a, b in zip(stoma.landmarks, plan.landmarks, strict=True):
+        assert a.key == b.key and np.linalg.norm(np.subtract(a.point_ct, b.point_ct)) < 3.0
+
+
 def test_save_and_load_round_trip(plan, tmp_path):
     out = save_plan(plan, tmp_path / "plan")
     back = load_plan(out)

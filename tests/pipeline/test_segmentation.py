@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from scipy import ndimage as ndi
 
 from app.pipeline.metrics import branches_detected, tree_length_detected
 from app.pipeline.phantom import SIZES, PhantomConfig, build_phantom
@@ -149,8 +150,9 @@ def test_no_air_raises_a_clear_error():
         segment_airways(_uniform_ct(40.0))
 
 
-def test_airways_joined_to_air_outside_the_body_are_refused_with_the_cause(phantom):
-    # a tracheostomy: a 4 mm channel of air from the trachea to the air in front of the chest
+def _tracheostomy(phantom) -> tuple[CTVolume, np.ndarray]:
+    """The phantom with a stoma: an 8 mm channel of air from the trachea to the air in front
+    of the chest; and the channel's voxels."""
     ct = phantom.ct
     ijk = np.round(ct.ct_to_ijk(_midpoint(phantom.tree, "Trachea"))[0]).astype(int)
     hu = np.array(ct.hu)
@@ -159,7 +161,33 @@ def test_airways_joined_to_air_outside_the_body_are_refused_with_the_cause(phant
     anterior_is_low_j = ct.ct_T_ijk[1, 1] > 0  # LPS: anterior is -y
     j = slice(0, ijk[1] + 1) if anterior_is_low_j else slice(ijk[1], None)
     hu[i, j, k] = -1000
-    with pytest.raises(SegmentationError, match="air outside the body"):
+    channel = np.zeros(ct.shape, dtype=bool)
+    channel[i, j, k] = True
+    return CTVolume(hu, ct.ct_T_ijk, ct.info), channel
+
+
+def test_a_tracheostomy_is_grown_inside_the_body_and_its_stoma_marked(phantom, seg, truth):
+    # the air in front of the chest joins the airways through the stoma: without the body's
+    # outline the growth is the whole room's air (refused); with it, the airways and the stoma
+    ct, channel = _tracheostomy(phantom)
+    tracheo = segment_airways(ct)
+    assert any("air outside the body" in n for n in tracheo.notes)
+    assert not (seg.mask & ~tracheo.mask).any()  # every airway voxel found without it
+    extra = tracheo.mask & ~seg.mask
+    assert extra.any() and not (extra & ~ndi.binary_dilation(channel, iterations=2)).any()
+    assert len(tracheo.openings_ct) > 0 and len(seg.openings_ct) == 0
+    front = phantom.ct.ijk_to_ct(np.argwhere(tracheo.mask))[:, 1].min()  # LPS: anterior is -y
+    assert np.all(tracheo.openings_ct[:, 1] < front + 5.0)  # the stoma's mouth, at the skin
+
+
+def test_a_large_air_space_inside_the_body_is_refused_with_the_cause(phantom):
+    # air of 6 cm across at the carina (a bulla): inside the body, so not a stoma
+    ct = phantom.ct
+    ijk = np.round(ct.ct_to_ijk(phantom.tree.by_name("RMB").points[0])[0]).astype(int)
+    hu = np.array(ct.hu)
+    r = np.round(30.0 / ct.spacing_mm).astype(int)
+    hu[tuple(slice(c - h, c + h + 1) for c, h in zip(ijk, r, strict=True))] = -1000
+    with pytest.raises(SegmentationError, match="emphysema"):
         segment_airways(CTVolume(hu, ct.ct_T_ijk, ct.info))
 
 
