@@ -868,7 +868,9 @@ class Workflow:
         if em_input not in (None, "igtl", "file"):
             raise WorkflowError(f"unknown receiver frame {em_input!r}",
                                 "choose LPS as is, or Slicer with EM over OpenIGTLink or files")
-        matrix = self.ct_T_em
+        from app.pipeline.export import check_ct_T_em
+
+        matrix = check_ct_T_em(self.ct_T_em, "the accepted ct_T_em")
         frame = "ct_T_em, LPS"
         if em_input is not None:
             matrix = slicer_to_parent_ras(matrix, em_input=em_input)  # type: ignore[arg-type]

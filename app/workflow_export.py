@@ -23,7 +23,8 @@ __all__ = ["FORMATS", "PUSH_FRAMES", "ExportFile", "export_file"]
 #: Download formats: name -> (file suffix, media type, what it holds).
 FORMATS: dict[str, tuple[str, str, str]] = {
     "json": (".json", "application/json", "ct_T_em with frames and metadata (LPS mm)"),
-    "tfm": (".tfm", "text/plain", "ITK transform holding em_T_ct (CT fixed, EM moving)"),
+    "tfm": (".tfm", "text/plain", "ITK transform holding em_T_ct (CT fixed, EM moving); in "
+            "Slicer for EM data loaded from LPS files, not for a tool over OpenIGTLink"),
     "dicom-reg": (".dcm", "application/dicom", "DICOM Spatial Registration (CT FoR)"),
 }
 

@@ -659,8 +659,8 @@ def push_transform(ct_T_em: ArrayLike, host: str, port: int, device_name: str = 
     Raises
     ------
     ValueError
-        If the matrix is not a finite 4x4, the device name is too long, or ``timeout_s`` is
-        not positive.
+        If the matrix is not a finite rigid 4x4, the device name is too long, or
+        ``timeout_s`` is not positive.
     DeviceError
         If the server cannot be reached within ``timeout_s`` or the connection drops.
     """
@@ -669,5 +669,7 @@ def push_transform(ct_T_em: ArrayLike, host: str, port: int, device_name: str = 
     m = np.asarray(ct_T_em, dtype=np.float64)
     if m.shape != (4, 4) or not np.all(np.isfinite(m)):
         raise ValueError(f"transform must be a finite 4x4, got shape {m.shape}")
+    if not is_rigid_pose(m):  # a navigation system would move the tool by a scaled or skewed map
+        raise ValueError("transform is not rigid (a rotation and a translation): not sent")
     with IgtlTransformSender(host, port, device_name, connect_timeout_s=timeout_s) as sender:
         sender.send(m, timestamp=timestamp)

@@ -283,6 +283,8 @@ def test_push_transform_to_closed_port_fails_fast() -> None:
         push_transform(np.eye(4), "127.0.0.1", _free_port(), timeout_s=1.0)
     with pytest.raises(ValueError, match="finite 4x4"):
         push_transform(np.eye(3), "127.0.0.1", _free_port())
+    with pytest.raises(ValueError, match="not rigid"):  # refused before connecting
+        push_transform(np.diag([2.0, 2.0, 2.0, 1.0]), "127.0.0.1", _free_port())
 
 
 class _RawServer:
