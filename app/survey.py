@@ -302,7 +302,9 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
             rec.record_event("registration_failed", reg_error)
         truth_doc = _ground_truth_doc(sim, plan)
         rec.write_result("ground_truth", truth_doc)
-        summary = {"outcome": status.state, "completion_time_s": status.elapsed_s,
+        summary = {"outcome": status.state, "elapsed_s": status.elapsed_s,
+                   **({"completion_time_s": status.elapsed_s} if status.state == "done"
+                      else {}),  # a completion time only for a survey that completed
                    "landmarks_reached": len(status.landmarks_reached),
                    "landmarks_skipped": list(status.landmarks_skipped)}
         if reg is not None:

@@ -614,7 +614,8 @@ class Workflow:
             self._trajectory, self._final_drive = traj, view
             self._truth_em_T_ct = None if truth is None else np.asarray(truth, dtype=np.float64)
         self._outcome = (state, st.reason, {
-            "outcome": state, "completion_time_s": float(st.elapsed_s),
+            "outcome": state, "elapsed_s": float(st.elapsed_s),
+            **({"completion_time_s": float(st.elapsed_s)} if state == "done" else {}),
             "landmarks_reached": len(st.landmarks_reached),
             "landmarks": list(st.landmarks_reached),
             "landmarks_skipped": list(st.landmarks_skipped), "n_em_samples": len(traj),

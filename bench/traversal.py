@@ -77,7 +77,8 @@ def run_case(plan, anatomy, driver: str, seed: int, out: Path, models: dict,
            "landmarks": list(res.status.landmarks_reached),
            "landmarks_skipped": list(res.status.landmarks_skipped),
            "path_error_mean_mm": pe.mean_mm, "path_error_sd_mm": pe.sd_mm,
-           "path_error_max_mm": pe.max_mm, "completion_time_s": res.status.elapsed_s,
+           "path_error_max_mm": pe.max_mm, "elapsed_s": res.status.elapsed_s,
+           "completion_time_s": res.status.elapsed_s if res.status.state == "done" else None,
            "max_wall_sdf_mm": float(anatomy[0].sdf(path).max()), "wall_s": wall,
            "target_error_mm": None, "confidence": None}
     # check the controller's own account against the truth: how near the true tip came to
@@ -95,6 +96,12 @@ def run_case(plan, anatomy, driver: str, seed: int, out: Path, models: dict,
     return row
 
 
+def _finite_mean(values: list) -> float:
+    """The mean of the values that are given and finite (NaN when none is)."""
+    v = np.array([np.nan if x is None else x for x in values], dtype=float)
+    return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+
 def summarise(rows: list[dict], drivers: list[str]) -> dict:
     out: dict = {"per_driver": {}, "paired_vs_amapt": {}}
     metrics = ("path_error_mean_mm", "completion_time_s", "target_error_mm")
@@ -103,8 +110,7 @@ def summarise(rows: list[dict], drivers: list[str]) -> dict:
         out["per_driver"][d] = {
             "cases": len(rs), "all_landmarks": sum(r["all_landmarks"] for r in rs),
             "wall_penetrations": sum(r["max_wall_sdf_mm"] > 0 for r in rs),
-            **{m: float(np.nanmean([np.nan if r[m] is None else r[m] for r in rs]))
-               for m in metrics}}
+            **{m: _finite_mean([r[m] for r in rs]) for m in metrics}}
     if "amapt" in drivers:
         base = {r["seed"]: r for r in rows if r["driver"] == "amapt"}
         for d in drivers:
@@ -112,10 +118,10 @@ def summarise(rows: list[dict], drivers: list[str]) -> dict:
                 continue
             pairs = [(base[r["seed"]], r) for r in rows if r["driver"] == d and r["seed"] in base]
             out["paired_vs_amapt"][d] = {}
-            for m in metrics:
-                ok = [(a[m], b[m]) for a, b in pairs if a[m] is not None and b[m] is not None]
-                if len(ok) >= 2:
-                    a, b = np.array(ok).T
+            for m in metrics:  # a failed case is NaN: left out of the tests, and counted
+                a, b = (np.array([np.nan if r[m] is None else r[m] for r in side], dtype=float)
+                        for side in zip(*pairs, strict=True)) if pairs else (np.zeros(0),) * 2
+                if (np.isfinite(a) & np.isfinite(b)).sum() >= 2:
                     out["paired_vs_amapt"][d][m] = asdict(compare_paired(a, b))
     return out
 
@@ -160,15 +166,16 @@ def main() -> None:
                 te = "-" if r["target_error_mm"] is None else f"{r['target_error_mm']:.2f}"
                 print(f"{d:11s} {seed:4d} {r['state']:8s} {r['landmarks_reached']:2d} "
                       f"{r['path_error_mean_mm']:7.2f} {r['path_error_sd_mm']:5.2f} "
-                      f"{r['path_error_max_mm']:5.2f} {r['completion_time_s']:6.1f} {te:>6s} "
+                      f"{r['path_error_max_mm']:5.2f} {r['elapsed_s']:6.1f} {te:>6s} "
                       f"{r['confidence'] or '-':5s} {r['wall_s']:6.0f} "
                       f"{max(r['landmark_approach_mm'].values(), default=0.0):6.1f}", flush=True)
     summary = summarise(rows, drivers)
     print("\nper driver (means over cases):")
     for d, s in summary["per_driver"].items():
         print(f"  {d:11s} all landmarks {s['all_landmarks']}/{s['cases']}, wall penetrations "
-              f"{s['wall_penetrations']}, path error {s['path_error_mean_mm']:.2f} mm, time "
-              f"{s['completion_time_s']:.1f} s, target error {s['target_error_mm']:.2f} mm")
+              f"{s['wall_penetrations']}, path error {s['path_error_mean_mm']:.2f} mm, completion "
+              f"time {s['completion_time_s']:.1f} s (completed surveys), target error "
+              f"{s['target_error_mm']:.2f} mm")
     for d, ms in summary["paired_vs_amapt"].items():
         for m, c in ms.items():
             print(f"  {d} vs amapt, {m}: {c['mean_b']:.2f} vs {c['mean_a']:.2f} "

@@ -218,7 +218,7 @@ def path_traversal_error(path_ct: NDArray, reference: AirwayTree, *,
     if not len(p):
         raise ValueError("the tip path is empty")
     d = reference.nearest(p).distance_mm
-    return PathError(float(d.mean()), float(d.std(ddof=1)) if len(d) > 1 else 0.0,
+    return PathError(float(d.mean()), float(d.std(ddof=1)) if len(d) > 1 else math.nan,
                      float(d.max()), len(d))
 
 
@@ -247,9 +247,15 @@ class PairedComparison:
 
 
 def compare_paired(a: NDArray, b: NDArray) -> PairedComparison:
-    """Paired t-test and Wilcoxon signed-rank test of ``a`` against ``b`` (NaN p when fewer
-    than 2 pairs or every difference is zero). Pairs with a NaN or infinite value are left
-    out and counted in ``n_dropped``; with none left the means are NaN."""
+    """Paired t-test and Wilcoxon signed-rank test of ``a`` against ``b``, both two-sided.
+
+    A p-value is NaN where its test is not defined: fewer than 2 pairs, every difference zero,
+    or (t-test) every difference the same, where the SD of the differences is zero and t is
+    infinite (scipy would give p = 0). Differences within rounding of the values (1e-12 of
+    their size) count as zero. The SD of the differences is NaN for one pair. Pairs with a NaN
+    or infinite value (a failed case: pass NaN for it) are left out and counted in
+    ``n_dropped``; with none left the means are NaN.
+    """
     from scipy import stats
 
     a = np.asarray(a, dtype=np.float64)
@@ -259,13 +265,18 @@ def compare_paired(a: NDArray, b: NDArray) -> PairedComparison:
     keep = np.isfinite(a) & np.isfinite(b)
     dropped = int((~keep).sum())
     a, b = a[keep], b[keep]
-    d = a - b
-    n = len(d)
-    t_p = w_p = float("nan")
-    if n >= 2 and np.any(d != 0):
-        t_p = float(stats.ttest_rel(a, b).pvalue)
-        w_p = float(stats.wilcoxon(a, b).pvalue)
+    n = len(a)
     if n == 0:
-        return PairedComparison(0, math.nan, math.nan, math.nan, math.nan, t_p, w_p, dropped)
-    return PairedComparison(n, float(a.mean()), float(b.mean()), float(d.mean()),
-                            float(d.std(ddof=1)) if n > 1 else 0.0, t_p, w_p, dropped)
+        return PairedComparison(0, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan,
+                                dropped)
+    d = a - b
+    tol = 1e-12 * max(float(np.abs(a).max()), float(np.abs(b).max()), 1e-300)
+    d[np.abs(d) <= tol] = 0.0
+    sd = float(d.std(ddof=1)) if n > 1 else math.nan
+    t_p = w_p = math.nan
+    if n >= 2 and np.any(d != 0):
+        w_p = float(stats.wilcoxon(d).pvalue)
+        if sd > tol:
+            t_p = float(stats.ttest_1samp(d, 0.0).pvalue)  # = ttest_rel(a, b)
+    return PairedComparison(n, float(a.mean()), float(b.mean()), float(d.mean()), sd, t_p, w_p,
+                            dropped)

@@ -200,7 +200,8 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
         seed=seed if isinstance(seed, int) else None,
         outcome=str(summary.get("outcome") or meta.get("status") or "-"),
         landmarks_reached=None if landmarks is None else int(landmarks),
-        completion_time_s=_num(summary.get("completion_time_s")), rms_mm=rms,
+        completion_time_s=(_num(summary.get("completion_time_s"))  # completed surveys only
+                           if summary.get("outcome") == "done" else None), rms_mm=rms,
         target_error_mm=_target_error(summary, reg, truth), path_error=path_err,
         path_t_s=t_s, path_error_mm=err, residuals_mm=residuals,
         perception=perception_label(extra.get("perception")))
@@ -238,18 +239,18 @@ def _means(figures: Sequence[SessionFigures]) -> dict[str, tuple[float, float, i
         v = np.array([getattr(f, attr) for f in figures if getattr(f, attr) is not None],
                      dtype=np.float64)
         if len(v):
-            out[attr] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v))
+            out[attr] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else math.nan,
+                         len(v))
     return out
 
 
 def _paired(a: Sequence[SessionFigures], b: Sequence[SessionFigures]
             ) -> dict[str, PairedComparison]:
     out = {}
-    for attr, _, _ in METRICS:
-        pairs = [(getattr(x, attr), getattr(y, attr)) for x, y in zip(a, b, strict=True)
-                 if getattr(x, attr) is not None and getattr(y, attr) is not None]
-        if pairs:
-            va, vb = (np.array(c, dtype=np.float64) for c in zip(*pairs, strict=True))
+    for attr, _, _ in METRICS:  # a figure missing on either side (a failed case) is NaN:
+        va, vb = (np.array([math.nan if (v := getattr(f, attr)) is None else v for f in side],
+                           dtype=np.float64) for side in (a, b))  # left out, and counted
+        if len(va) and (np.isfinite(va) & np.isfinite(vb)).any():
             out[attr] = compare_paired(va, vb)
     return out
 
@@ -353,11 +354,11 @@ def report_html(report: Report, *, title: str = "SpReg session report",
              _table(table2, "Table II. Means over the selection")]
     if report.paired is not None:
         la, lb, comps = report.paired
-        table3 = [("figure", "n", f"mean {la}", f"mean {lb}", f"mean {la} - {lb}",
-                   "SD of difference", "paired t-test p", "Wilcoxon p")]
-        table3 += [(label, str(c.n), f"{c.mean_a:.2f}", f"{c.mean_b:.2f}",
-                    f"{c.mean_difference:.2f}", f"{c.sd_difference:.2f}", _p(c.t_test_p),
-                    _p(c.wilcoxon_p))
+        table3 = [("figure", "n", "pairs left out", f"mean {la}", f"mean {lb}",
+                   f"mean {la} - {lb}", "SD of difference", "paired t-test p", "Wilcoxon p")]
+        table3 += [(label, str(c.n), str(c.n_dropped), f"{c.mean_a:.2f}", f"{c.mean_b:.2f}",
+                    f"{c.mean_difference:.2f}", format_metric(c.sd_difference, ".2f"),
+                    _p(c.t_test_p), _p(c.wilcoxon_p))
                    for a, label, _ in METRICS if (c := comps.get(a)) is not None]
         parts.append(_table(table3, f"Table III. Paired comparison, {la} vs {lb}"))
     parts += [f"<p><em>{escape(n)}</em></p>" for n in report.notes]

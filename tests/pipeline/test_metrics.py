@@ -138,3 +138,16 @@ def test_compare_paired_against_a_hand_computed_example_and_drops_failed_pairs()
     assert with_failed.t_test_p == pytest.approx(r.t_test_p)
     none = compare_paired(np.array([np.nan]), np.array([1.0]))
     assert none.n == 0 and np.isnan(none.mean_a) and np.isnan(none.t_test_p)
+
+
+def test_compare_paired_gives_no_p_where_a_test_is_not_defined():
+    # every difference the same: SD 0, t infinite; scipy says p = 0, which claims too much
+    same = compare_paired(np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 2.0]))
+    assert np.isnan(same.t_test_p) and same.sd_difference == 0.0
+    assert same.wilcoxon_p == pytest.approx(0.25)  # 3 positive of 3: 2 / 2**3
+    # differences of rounding only: no difference at all
+    noise = compare_paired(np.array([0.1 + 0.2, 0.3]), np.array([0.3, 0.1 + 0.2]))
+    assert noise.mean_difference == 0.0 and np.isnan(noise.t_test_p)
+    assert np.isnan(noise.wilcoxon_p)
+    one = compare_paired(np.array([1.0]), np.array([0.0]))  # one pair: its SD is not 0
+    assert one.n == 1 and np.isnan(one.sd_difference) and np.isnan(one.t_test_p)

@@ -36,7 +36,7 @@ def straight_tree() -> AirwayTree:
 
 def make_session(folder, *, model: str, seed: int, rms: float, offset_mm: float,
                  landmarks: int = 3, time_s: float = 40.0, reg_shift_mm: float = 1.0,
-                 truth: bool = True, summary_te: float | None = None):
+                 truth: bool = True, summary_te: float | None = None, outcome: str = "done"):
     """A recorded synthetic session with registration.json and (optionally) ground truth.
 
     The true tip runs up the z axis ``offset_mm`` off it (so the path error is exactly
@@ -56,7 +56,7 @@ def make_session(folder, *, model: str, seed: int, rms: float, offset_mm: float,
             "ct_T_em": TRUE_CT_T_EM.tolist(),
             "targets_ct": {"RUL": [1.0, 2.0, 3.0], "LLL": [-4.0, 5.0, 60.0]},
             "tip_path": {"t_s": (t + 100).tolist(), "position_ct": pos.tolist()}})
-    summary = {"outcome": "done", "rms_mm": rms, "landmarks_reached": landmarks,
+    summary = {"outcome": outcome, "rms_mm": rms, "landmarks_reached": landmarks,
                "completion_time_s": time_s}
     if summary_te is not None:
         summary["target_error_mm"] = summary_te
@@ -139,6 +139,20 @@ def test_a_repeated_case_and_seed_pairs_the_later_session_with_a_note(tmp_path):
     rms = rep.paired[2]["rms_mm"]
     assert rms.n == 3 and rms.mean_difference == pytest.approx((1.0 - 0.5 - 2.0) / 3)
     assert any("a0 repeated by a0-again" in n for n in rep.notes)
+
+
+def test_an_aborted_survey_has_no_completion_time_and_its_pair_is_counted_out(tmp_path):
+    folders = _pairs(tmp_path)
+    folders[2] = make_session(tmp_path / "a1-aborted", model="amapt", seed=1, rms=1.5,
+                              offset_mm=2.0, time_s=300.0, outcome="aborted")  # time limit
+    rep = build_report(folders, reference=straight_tree())
+    assert rep.means["completion_time_s"][2] == 5  # the 300 s of the abort is not one
+    t = rep.paired[2]["completion_time_s"]
+    assert (t.n, t.n_dropped) == (2, 1)
+    # every completed pair took 40 s: no difference, no test (not p = 0)
+    assert t.mean_difference == 0.0 and math.isnan(t.t_test_p)
+    html = report_html(rep)
+    assert "pairs left out" in html
 
 
 def test_report_with_explicit_groups(tmp_path):
