@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sqlite3
 import tempfile
 import threading
 import time
@@ -50,7 +51,13 @@ from app.ct_source import (
 )
 from app.pipeline.perception import describe_perceiver
 from app.pipeline.transforms import transform_points
-from app.sessions import SessionIndex, SessionMeta, SessionRecorder, new_session_folder
+from app.sessions import (
+    SessionError,
+    SessionIndex,
+    SessionMeta,
+    SessionRecorder,
+    new_session_folder,
+)
 from app.sessions import write_result as write_session_result
 from app.workflow_backend import Backend, DeviceSet, SimBackend
 from app.workflow_export import FORMATS, ExportFile, export_file
@@ -621,17 +628,27 @@ class Workflow:
             "landmarks_skipped": list(st.landmarks_skipped), "n_em_samples": len(traj),
             **({} if view.real_time_factor is None
                else {"real_time_factor": round(view.real_time_factor, 3)})})
-        if self._recorder is not None:
-            self._recorder.set_summary(**self._outcome[2])
-        truth_doc = dev.ground_truth() if dev is not None else None
-        if truth_doc is not None and self._session_folder is not None:
-            write_session_result(self._session_folder, "ground_truth", truth_doc)
+        rec = self._recorder
+        problem = None
+        try:
+            if rec is not None:
+                rec.set_summary(**self._outcome[2])
+            truth_doc = dev.ground_truth() if dev is not None else None
+            if truth_doc is not None and self._session_folder is not None:
+                write_session_result(self._session_folder, "ground_truth", truth_doc)
+        except (SessionError, OSError) as e:  # the drive's outcome stands; the record may not
+            problem = e
         if dev is not None:
             dev.close()
         reached = ", ".join(st.landmarks_reached) or "none"
         msg = f"{state} after {st.elapsed_s:.0f} s: {len(traj)} EM samples; reached {reached}"
         if st.landmarks_skipped:
             msg += f"; not reached: {', '.join(st.landmarks_skipped)}"
+        problem = (rec.error if rec is not None else None) or problem
+        if problem is not None:
+            logger.error("the session's recording failed: %s", problem)
+            msg += (f". THE RECORDING FAILED ({problem}): the session folder is incomplete; "
+                    "free disk space or check the sessions folder")
         if state == "aborted":
             self._set(Step.DRIVE, status=StepStatus.FAILED, message=msg,
                       error=st.reason or "aborted",
@@ -641,25 +658,46 @@ class Workflow:
             self._set(Step.DRIVE, status=StepStatus.DONE, progress=1.0, message=msg,
                       error=None, hint="")
 
-    def _end_session(self, summary: dict | None = None) -> None:
+    def _end_session(self, summary: dict | None = None) -> str | None:
         """Close the session of the last drive (kept open for its registration), with the
-        drive's outcome: complete, or aborted if the drive was."""
+        drive's outcome: complete, or aborted if the drive was. Returns why it could not be
+        closed (session.json not written: it stays ``recording``, and a later call tries
+        again), else None."""
         rec = self._recorder
         if rec is None or rec.closed:
-            return
+            return None
         state, reason, outcome = self._outcome or ("aborted", "ended before the drive "
                                                    "finished", {})
-        if state == "aborted":
-            rec.abort(reason or "aborted", {**outcome, **(summary or {})})
-        else:
-            rec.close({**outcome, **(summary or {})})
+        try:
+            if state == "aborted":
+                rec.abort(reason or "aborted", {**outcome, **(summary or {})})
+            else:
+                rec.close({**outcome, **(summary or {})})
+        except (SessionError, OSError) as e:
+            logger.error("cannot close the session in %s: %s", self._session_folder, e)
+            return str(e)
+        return None
 
     def _end_drive_recording(self, reason: str) -> None:
         rec = self._recorder
         if rec is not None and not rec.closed:
-            rec.abort(reason)
+            try:
+                rec.abort(reason)
+            except (SessionError, OSError) as e:
+                logger.error("cannot close the session in %s: %s", self._session_folder, e)
         if self._devices is not None:
             self._devices.close()
+
+    def _record_event(self, kind: str, message: str, data: dict | None = None) -> None:
+        """An event into the open session, if any; a recording that fails never stops the
+        action it records (an emergency stop, an accept): the error is logged."""
+        rec = self._recorder
+        if rec is None or rec.closed:
+            return
+        try:
+            rec.record_event(kind, message, data)
+        except (SessionError, OSError) as e:
+            logger.error("cannot record %s in the session: %s", kind, e)
 
     def _running_autopilot(self, client: Client, action: str) -> Any:
         self.control.check(client)
@@ -710,9 +748,7 @@ class Workflow:
             ap.emergency_stop(why)  # stops the robot in this thread first
         elif dev is not None and dev.robot is not None:  # real devices may have no robot
             dev.robot.stop()
-        rec = self._recorder
-        if rec is not None and not rec.closed:
-            rec.record_event("emergency_stop", why)
+        self._record_event("emergency_stop", why)
         self._touch()
 
     def take_over(self, client: Client) -> None:
@@ -754,7 +790,7 @@ class Workflow:
         self.control.check(client)
         self._pending_registration("accept")
         view = self._registration_view()
-        folder, rec = self._session_folder, self._recorder
+        folder = self._session_folder
         if folder is not None:  # saved first: an accepted registration is always on disk
             from app.pipeline.registration_io import result_to_dict
 
@@ -770,13 +806,20 @@ class Workflow:
                                     "sessions folder, then accept again") from e
         with self._lock:
             self._reg_state = "accepted"
+        note = ""
         if folder is not None:
-            if rec is not None and not rec.closed:
-                rec.record_event("registration", "accepted", {"rms_mm": view.rms_mm})
-            self._end_session({"rms_mm": view.rms_mm, "target_error_mm": view.target_error_mm,
-                               "registration": "accepted"})
-            self.index.update(folder)
-        self._set(Step.REGISTER, message=f"accepted: RMS {view.rms_mm:.2f} mm")
+            self._record_event("registration", "accepted", {"rms_mm": view.rms_mm})
+            why = self._end_session({"rms_mm": view.rms_mm,
+                                     "target_error_mm": view.target_error_mm,
+                                     "registration": "accepted"})
+            if why is not None:  # the registration itself is saved (above)
+                note = (f"; the session could not be closed ({why}): it is tried again when "
+                        "the next drive starts or the workstation stops")
+            try:
+                self.index.update(folder)
+            except (SessionError, OSError, sqlite3.Error) as e:
+                logger.error("cannot index %s: %s", folder, e)
+        self._set(Step.REGISTER, message=f"accepted: RMS {view.rms_mm:.2f} mm{note}")
         self._reset_from(Step.EXPORT)
         self._set(Step.EXPORT, message="choose a format to download, or push over OpenIGTLink")
 

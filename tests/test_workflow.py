@@ -716,6 +716,31 @@ def test_review_compares_and_reports_recorded_sessions(tmp_path, phantom_dir, fa
         assert frame.ct_T_em is None and "another" in frame.note
 
 
+def test_a_failing_recording_never_stops_an_emergency_stop_or_an_accept(tmp_path, phantom_dir,
+                                                                       fast_plan, monkeypatch):
+    from app.sessions import SessionError
+
+    wf = _wf(tmp_path, phantom_dir)
+    _to_model(wf, phantom_dir)
+    _drive_and_register(wf)
+    rec, folder = wf._recorder, wf._session_folder
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(rec, "record_event", lambda *a, **k: (_ for _ in ()).throw(
+        SessionError("the recorder cannot write")))
+    monkeypatch.setattr(rec, "close", full)
+    wf.emergency_stop(OP)  # recorded or not, it stops (here: nothing to stop any more)
+    wf.accept_registration(OP)
+    v = wf.snapshot().steps[Step.REGISTER.index]
+    assert "accepted: RMS" in v.message and "could not be closed" in v.message
+    assert (folder / "registration.json").is_file()  # the accepted registration is saved
+    monkeypatch.undo()  # space again: closing it is tried again, and now works
+    assert wf._end_session() is None
+    assert json.loads((folder / "session.json").read_text())["status"] == "complete"
+
+
 def test_the_workstation_indexes_sessions_recorded_without_it(tmp_path, phantom_dir):
     from tests.sessions.synthetic import record_synthetic
 

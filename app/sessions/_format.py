@@ -10,6 +10,7 @@ import json
 import math
 import os
 import re
+import socket
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,7 @@ __all__ = [
     "jsonable",
     "result_path",
     "segment_name",
+    "writer_identity",
 ]
 
 FORMAT_NAME = "spreg-session"
@@ -65,6 +67,21 @@ class Status:
     RECORDING = "recording"  # open, or interrupted (crash) if no recorder runs any more
     COMPLETE = "complete"
     ABORTED = "aborted"
+    # never written: what a reader reports for "recording" whose writer process has ended
+    INTERRUPTED = "interrupted"
+
+
+def _boot_id() -> str | None:
+    """This boot of the machine (Linux), or None: a process id is only unique within one."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text(encoding="ascii").strip() or None
+    except OSError:
+        return None
+
+
+def writer_identity() -> dict:
+    """Who writes a session: ``{"host", "pid", "boot_id"}`` of this process (``session.json``)."""
+    return {"host": socket.gethostname(), "pid": os.getpid(), "boot_id": _boot_id()}
 
 
 def segment_name(segment: int) -> str:

@@ -14,14 +14,14 @@ import math
 import os
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
 from app.sessions._format import SESSION_JSON, SessionError
-from app.sessions.reader import read_session_json
+from app.sessions.reader import read_session_json, session_status
 
 __all__ = ["SCHEMA_VERSION", "SessionEntry", "SessionIndex"]
 
@@ -61,8 +61,10 @@ class SessionEntry:
     """One row of the index. Times are ISO 8601 UTC; figures are None when not known.
 
     ``outcome`` is the summary's outcome if the workflow gave one, else the status
-    (``complete``/``aborted``/``recording``). ``rms_mm`` falls back to ``registration.json``.
-    ``folder`` is relative to the index root when the session lies under it.
+    (``complete``/``aborted``/``recording``/``interrupted``: see
+    :func:`~app.sessions.reader.session_status`). ``rms_mm`` falls back to
+    ``registration.json``. ``folder`` is relative to the index root when the session lies
+    under it. A ``session.json`` value of the wrong type is indexed as None.
     """
 
     session_id: str
@@ -123,7 +125,9 @@ class SessionIndex:
     def rebuild(self) -> int:
         """Recreate the index from every session folder directly under the root.
 
-        Folders that are not sessions are skipped (logged). Returns the number indexed.
+        Folders that are not sessions are skipped (logged), and so are copies: of folders
+        holding one session id, only the one named as the id (else the first by name) is
+        indexed. Returns the number indexed.
         """
         entries = self._entries_under_root()
         with self._write() as con:
@@ -137,32 +141,52 @@ class SessionIndex:
         new: index every session folder directly under the root that it lacks (a ``spreg
         traverse --out ROOT/NAME`` session, or one whose indexing was cut short), read again
         those indexed as still recording (ended, or cut short, since), and forget entries whose
-        folder is gone. Returns (added or refreshed, forgotten)."""
+        folder is gone (by folder: a renamed folder is the same session, indexed under its new
+        name). A copied folder (a session id indexed from another folder that is still there)
+        is left out as :meth:`rebuild` leaves it out. Returns (added or refreshed, forgotten).
+        """
         with self._read() as con:
             known = dict(con.execute("SELECT folder, session_id FROM sessions").fetchall())
             recording = {f for (f,) in con.execute(
                 "SELECT folder FROM sessions WHERE status = 'recording'").fetchall()}
-        new = self._entries_under_root(skip=set(known) - recording)
-        gone = [sid for folder, sid in known.items()
-                if not (self.root / folder / SESSION_JSON).is_file()]
+        gone = [f for f in known if not (self.root / f / SESSION_JSON).is_file()]
+        skip = set(known) - recording
+        kept = {sid: f for f, sid in known.items() if f in skip and f not in gone}
+        new = self._entries_under_root(skip=skip, indexed=kept)
         with self._write() as con:
+            for folder in gone:
+                con.execute("DELETE FROM sessions WHERE folder = ?", (folder,))
             for e in new:
                 self._upsert(con, e)
-            for sid in gone:
-                con.execute("DELETE FROM sessions WHERE session_id = ?", (sid,))
         return len(new), len(gone)
 
-    def _entries_under_root(self, skip: set[str] = frozenset()) -> list[SessionEntry]:
+    def _entries_under_root(self, skip: set[str] = frozenset(),
+                            indexed: Mapping[str, str] | None = None) -> list[SessionEntry]:
         """Entries of the session folders directly under the root, except those named in
-        ``skip``; a folder that cannot be read is logged and left out (one, not all)."""
-        entries = []
+        ``skip``; a folder that cannot be read is logged and left out (one, not all).
+
+        Of folders holding one session id, among them and the folder ``indexed`` maps that id
+        to (session id -> folder, kept as it is), only :func:`_preferred` is returned; the
+        others are logged."""
+        by_id: dict[str, list[SessionEntry]] = {}
         for sub in sorted(p for p in self.root.iterdir() if p.is_dir()):
             if sub.name in skip or not (sub / SESSION_JSON).is_file():
                 continue
             try:
-                entries.append(self._entry(sub))
-            except (SessionError, ValueError, TypeError) as e:
-                logger.warning("not indexed: %s: %s", sub, e)
+                e = self._entry(sub)
+            except (SessionError, ValueError, TypeError) as err:
+                logger.warning("not indexed: %s: %s", sub, err)
+                continue
+            by_id.setdefault(e.session_id, []).append(e)
+        entries = []
+        for sid, group in by_id.items():
+            folders = [e.folder for e in group]
+            if indexed and sid in indexed:
+                folders.append(indexed[sid])
+            keep = _preferred(sid, folders)
+            if len(folders) > 1:
+                _log_copies(sid, keep, [f for f in folders if f != keep])
+            entries.extend(e for e in group if e.folder == keep)
         return entries
 
     # ------------------------------------------------------------------ reading
@@ -224,7 +248,19 @@ class SessionIndex:
             yield con
 
     def _entry(self, folder: Path) -> SessionEntry:
+        """The entry of one folder; values of the wrong type are left empty (None).
+
+        Raises
+        ------
+        SessionError
+            If it is not a session folder, or ``created``, ``case_id`` or ``status`` is not a
+            string (nothing to list it by).
+        """
         meta = read_session_json(folder)
+        for key in ("created", "case_id", "status"):
+            if key in meta and not isinstance(meta[key], str):
+                raise SessionError(f"{folder / SESSION_JSON}: {key} must be a string, got "
+                                   f"{type(meta[key]).__name__}")
         summary = meta.get("summary")
         if not isinstance(summary, dict):  # an odd summary leaves its columns empty
             summary = {}
@@ -237,24 +273,23 @@ class SessionIndex:
         except ValueError:  # another drive (Windows)
             shown = folder.resolve()
         landmarks = summary.get("landmarks_reached")
-        if isinstance(landmarks, list):
-            landmarks = len(landmarks)
-        else:  # a count or a list of names; anything else is not indexed
-            landmarks = _num(landmarks)
+        # a count or a list of names; anything else is not indexed
+        count = len(landmarks) if isinstance(landmarks, list) else _count(landmarks)
+        status = session_status(meta) if "status" in meta else ""
         return SessionEntry(
-            session_id=str(meta.get("session_id") or folder.name),
+            session_id=_text(meta.get("session_id")) or folder.name,
             folder=shown.as_posix(),
-            created=str(meta.get("created", "")),
-            ended=meta.get("ended"),
-            case_id=str(meta.get("case_id", "")),
-            plan_id=meta.get("plan_id"),
-            status=str(meta.get("status", "")),
-            outcome=summary.get("outcome") or meta.get("status"),
+            created=meta.get("created", ""),
+            ended=_text(meta.get("ended")),
+            case_id=meta.get("case_id", ""),
+            plan_id=_text(meta.get("plan_id")),
+            status=status,
+            outcome=_text(summary.get("outcome")) or status or None,
             target_error_mm=_num(summary.get("target_error_mm")),
             rms_mm=rms,
             completion_time_s=_num(summary.get("completion_time_s")),
-            landmarks_reached=None if landmarks is None else int(landmarks),
-            software_version=meta.get("software_version"),
+            landmarks_reached=count,
+            software_version=_text(meta.get("software_version")),
             indexed=datetime.now(UTC).isoformat(),
         )
 
@@ -266,9 +301,42 @@ class SessionIndex:
 
 
 def _num(x: object) -> float | None:
-    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+    """``x`` as a finite float, or None (not a number, a bool, NaN/inf, beyond float)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
         return None
-    return float(x)
+    try:
+        f = float(x)
+    except OverflowError:  # an int beyond any float
+        return None
+    return f if math.isfinite(f) else None
+
+
+_INT_MAX = 2 ** 63 - 1  # SQLite INTEGER
+
+
+def _count(x: object) -> int | None:
+    """``x`` as a whole count that SQLite can hold (0..2**63-1), or None."""
+    f = _num(x)
+    if f is None or f < 0 or f != int(f) or f > _INT_MAX:
+        return None
+    return x if isinstance(x, int) else int(f)
+
+
+def _text(x: object) -> str | None:
+    """``x`` if it is a non-empty string, else None."""
+    return x if isinstance(x, str) and x else None
+
+
+def _preferred(session_id: str, folders: list[str]) -> str:
+    """Of folders holding the same session id, the one to index: the one named as the id,
+    else the first by name (so a rebuild and a sync agree, whatever the order they are
+    found in)."""
+    return min(folders, key=lambda f: (Path(f).name != session_id, f))
+
+
+def _log_copies(session_id: str, kept: str, others: list[str]) -> None:
+    logger.warning("session id %s is in %d folders: indexed %s, not %s (a copy?)",
+                   session_id, 1 + len(others), kept, ", ".join(others))
 
 
 def _registration_rms(folder: Path) -> float | None:

@@ -5,6 +5,10 @@ line of a stream (or trailing NUL bytes, as a power loss may leave) is dropped, 
 listed in ``frames.csv`` that never reached the video are left out; each such repair is a
 sentence in :attr:`Session.notes`. Anything else that is malformed is an error naming the file
 and line.
+
+A session whose ``session.json`` still says ``recording`` although its writer, a process on
+this host, has ended is reported as ``interrupted`` (:func:`session_status`); the folder is not
+changed.
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ from app.sessions import _format as F
 from app.sessions._format import Event, PredictionRecord, SessionError, Status
 from app.sessions._video import SegmentedVideoReader
 
-__all__ = ["EmTrack", "FrameIndex", "RobotLog", "Session", "load_session", "read_session_json"]
+__all__ = ["EmTrack", "FrameIndex", "RobotLog", "Session", "load_session", "read_session_json",
+           "session_status"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,11 +164,14 @@ class Session:
 
     @property
     def status(self) -> str:
-        return str(self.meta.get("status"))
+        """The status of :func:`session_status` (``interrupted`` for a dead writer), now."""
+        return session_status(self.meta)
 
     @property
     def summary(self) -> dict:
-        return dict(self.meta.get("summary") or {})
+        """``session.json``'s summary; {} when it has none or it is not a mapping (a note)."""
+        summary = self.meta.get("summary")
+        return dict(summary) if isinstance(summary, dict) else {}
 
     def frame(self, k: int) -> CameraFrame | None:
         """The ``k``-th recorded frame (RGB, MJPG-decoded), or None if it cannot be decoded."""
@@ -229,6 +237,50 @@ def read_session_json(folder: str | os.PathLike) -> dict:
     return meta
 
 
+def session_status(meta: dict) -> str:
+    """The status of a session described by ``meta`` (its ``session.json``), as it is now.
+
+    ``session.json``'s own status, except that ``recording`` becomes ``interrupted`` when its
+    ``writer`` is a process of this host (same host name and, where known, boot) that is no
+    longer running. A writer on another host, or a folder without ``writer`` (written before
+    it was recorded), keeps ``recording``: whether that process runs cannot be told here.
+    """
+    status = str(meta.get("status"))
+    if status == Status.RECORDING and _writer_is_gone(meta.get("writer")):
+        return Status.INTERRUPTED
+    return status
+
+
+def _writer_is_gone(writer: object) -> bool:
+    """True if ``writer`` (``{"host", "pid", "boot_id"}``) names a process of this host that
+    has ended; False when it runs, is elsewhere, or cannot be told."""
+    me = F.writer_identity()
+    if not isinstance(writer, dict) or writer.get("host") != me["host"]:
+        return False
+    pid = writer.get("pid")
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return False
+    boot = writer.get("boot_id")
+    if isinstance(boot, str) and boot and me["boot_id"] not in (None, boot):
+        return True  # the machine restarted since: that process is gone, whatever its pid
+    return not _process_runs(pid)
+
+
+def _process_runs(pid: int) -> bool:
+    """Whether a process ``pid`` exists on this machine (signal 0 checks, sends nothing)."""
+    if pid == os.getpid() or os.name != "posix":  # elsewhere os.kill would end the process
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by another user
+        return True
+    except OSError:  # cannot tell (e.g. a pid out of range): say it may run
+        return True
+    return True
+
+
 def load_session(folder: str | os.PathLike, *, check_video: bool = True) -> Session:
     """Read every stream of a session folder.
 
@@ -248,11 +300,22 @@ def load_session(folder: str | os.PathLike, *, check_video: bool = True) -> Sess
     p = Path(folder)
     meta = read_session_json(p)
     notes: list[str] = []
-    if meta.get("status") == Status.RECORDING:
+    status = session_status(meta)
+    if status == Status.RECORDING:
         notes.append("status is 'recording': the recording is still running or was "
                      "interrupted (the process ended without closing it)")
-    elif meta.get("status") == Status.ABORTED:
+    elif status == Status.INTERRUPTED:
+        notes.append("status is 'recording' but its writer (process "
+                     f"{meta['writer'].get('pid')} on this host) has ended: the recording "
+                     "was interrupted")
+    elif status == Status.ABORTED:
         notes.append(f"the recording was aborted: {meta.get('abort_reason')}")
+    if meta.get("write_error"):
+        notes.append(f"writing the session failed, so records may be missing: "
+                     f"{meta['write_error']}")
+    if meta.get("summary") is not None and not isinstance(meta.get("summary"), dict):
+        notes.append(f"{F.SESSION_JSON}: summary is not a mapping "
+                     f"({type(meta['summary']).__name__}); ignored")
     em = _parse_em(_csv_rows(p / F.EM_CSV, F.EM_HEADER, notes))
     robot = _parse_robot(_csv_rows(p / F.ROBOT_CSV, F.ROBOT_HEADER, notes))
     preds = _jsonl(p / F.PREDICTIONS_JSONL, PredictionRecord.from_json, notes)

@@ -12,6 +12,18 @@ text file may be cut; :func:`app.sessions.reader.load_session` drops it with a n
 
 Threads: every ``record_*`` method may be called from any thread; each stream has its own lock,
 so a frame being encoded does not hold up an EM sample.
+
+Write errors
+------------
+A failed write (a full disk, say) raises from the call that made it, and the flush timer logs
+its own; the first one is also kept in :attr:`SessionRecorder.error`, so that a caller that
+swallows recording errors (the autopilot does: recording must never stop the robot) can still
+tell the operator the session is incomplete. The flush goes on with the other streams, and a
+session ended after an error says so in ``session.json`` (``write_error``).
+
+``session.json`` also names its writer (``writer``: host, process id, boot id), so that a
+reader on the same host can tell a recording whose process has died (``interrupted``) from
+one still running; see :func:`app.sessions.reader.session_status`.
 """
 
 from __future__ import annotations
@@ -98,10 +110,15 @@ def _one_line(text: str | None) -> str:
 
 
 class _Stream:
-    """One append-only text file with its own lock."""
+    """One append-only text file with its own lock.
 
-    def __init__(self, path: Path, header: tuple[str, ...] | None) -> None:
+    ``on_error`` is told of every ``OSError`` a write, flush or close raises (then re-raised).
+    """
+
+    def __init__(self, path: Path, header: tuple[str, ...] | None,
+                 on_error: Callable[[BaseException], None]) -> None:
         self.path = path
+        self.on_error = on_error
         self.lock = threading.Lock()
         self.file: IO[str] | None = open(path, "x", encoding="utf-8", newline="")
         self.csv = csv.writer(self.file, lineterminator="\n")
@@ -113,35 +130,59 @@ class _Stream:
 
     def row(self, values: Iterable[str]) -> None:
         with self.lock:
-            if self.file is None:
-                raise SessionError(f"the recorder is closed: cannot write {self.path.name}")
-            self.csv.writerow(values)
+            self._open_file()
+            try:
+                self.csv.writerow(values)
+            except OSError as e:
+                self.on_error(e)
+                raise
             self.count += 1
             self.dirty = True
 
     def line(self, text: str) -> None:
         with self.lock:
-            if self.file is None:
-                raise SessionError(f"the recorder is closed: cannot write {self.path.name}")
-            self.file.write(text)
+            file = self._open_file()
+            try:
+                file.write(text)
+            except OSError as e:
+                self.on_error(e)
+                raise
             self.count += 1
             self.dirty = True
 
     def flush(self, *, sync: bool = True) -> None:
         with self.lock:
             if self.file is not None and self.dirty:
-                self.file.flush()
-                if sync:
-                    os.fsync(self.file.fileno())
+                try:
+                    self.file.flush()
+                    if sync:
+                        os.fsync(self.file.fileno())
+                except OSError as e:
+                    self.on_error(e)
+                    raise
                 self.dirty = False
 
     def close(self) -> None:
+        """Flush, fsync and close; the file is closed (no more records) even if that fails."""
         with self.lock:
-            if self.file is not None:
-                self.file.flush()
-                os.fsync(self.file.fileno())
-                self.file.close()
-                self.file = None
+            file, self.file = self.file, None
+            if file is None:
+                return
+            try:
+                try:
+                    file.flush()
+                    os.fsync(file.fileno())
+                finally:
+                    file.close()
+            except OSError as e:
+                self.on_error(e)
+                raise
+
+    def _open_file(self) -> IO[str]:
+        """The file (caller holds the lock); SessionError once the stream is closed."""
+        if self.file is None:
+            raise SessionError(f"the recorder is closed: cannot write {self.path.name}")
+        return self.file
 
 
 class SessionRecorder:
@@ -196,12 +237,17 @@ class SessionRecorder:
         self._reason: str | None = None
         self._ended: datetime | None = None
         self._summary: dict = {}
+        self._writer = F.writer_identity()
         self._state_lock = threading.Lock()
-        self._em = _Stream(self.folder / F.EM_CSV, F.EM_HEADER)
-        self._robot = _Stream(self.folder / F.ROBOT_CSV, F.ROBOT_HEADER)
-        self._pred = _Stream(self.folder / F.PREDICTIONS_JSONL, None)
-        self._events = _Stream(self.folder / F.EVENTS_JSONL, None)
-        self._frames = _Stream(self.folder / F.FRAMES_CSV, F.FRAMES_HEADER)
+        self._error: BaseException | None = None
+        self._error_lock = threading.Lock()
+        self._stopped = False  # streams and video closed: no more records (status may lag)
+        err = self._note_error
+        self._em = _Stream(self.folder / F.EM_CSV, F.EM_HEADER, err)
+        self._robot = _Stream(self.folder / F.ROBOT_CSV, F.ROBOT_HEADER, err)
+        self._pred = _Stream(self.folder / F.PREDICTIONS_JSONL, None, err)
+        self._events = _Stream(self.folder / F.EVENTS_JSONL, None, err)
+        self._frames = _Stream(self.folder / F.FRAMES_CSV, F.FRAMES_HEADER, err)
         self._streams = (self._em, self._robot, self._pred, self._events, self._frames)
         self._video = SegmentedVideoWriter(self.folder, fps=camera_rate_hz,
                                            max_at_risk_s=self.flush_interval_s / 2,
@@ -221,11 +267,21 @@ class SessionRecorder:
 
     @property
     def status(self) -> str:
+        """The status ``session.json`` holds: ``recording`` until an ending was saved."""
         return self._status
 
     @property
     def closed(self) -> bool:
+        """True once :meth:`close` or :meth:`abort` has saved the ending in ``session.json``."""
         return self._status != Status.RECORDING
+
+    @property
+    def error(self) -> BaseException | None:
+        """The first error writing this session's files (e.g. ``OSError`` ENOSPC), or None.
+
+        It stays set once set: records were lost even if later writes succeed again.
+        """
+        return self._error
 
     # ------------------------------------------------------------------ recording
     def record_em(self, sample: TrackerSample) -> None:
@@ -260,9 +316,13 @@ class SessionRecorder:
     def record_frame(self, frame: CameraFrame) -> None:
         """Encode a camera frame into the video (MJPG, quality 95) and index it in frames.csv."""
         with self._video_lock:
-            if self.closed:
+            if self._stopped:
                 raise SessionError("the recorder is closed: cannot write the video")
-            segment, position = self._video.write(frame.image)
+            try:
+                segment, position = self._video.write(frame.image)
+            except OSError as e:
+                self._note_error(e)
+                raise
         self._frames.row([str(int(frame.index)), F.fmt_float(frame.t_s), str(segment),
                           str(position)])
 
@@ -280,7 +340,7 @@ class SessionRecorder:
     def write_result(self, name: str, obj: Mapping) -> Path:
         """Write ``<name>.json`` atomically (e.g. ``registration``); see :func:`write_result`."""
         path = write_result(self.folder, name, obj)
-        if not self.closed:
+        if not self._stopped:
             self.record_event("result", f"wrote {path.name}", {"name": name})
         return path
 
@@ -293,27 +353,59 @@ class SessionRecorder:
         """
         with self._state_lock:
             self._summary.update(F.jsonable(values))
-            if self.closed:
+            if self._stopped:  # ended (or ending): the ending writes it
                 return
             self._write_session_json()
         self._update_index()
 
     def flush(self) -> None:
-        """Flush and fsync every stream now (the timer does this every ``flush_interval_s``)."""
-        for s in self._streams:
-            s.flush()
+        """Flush and fsync every stream, and the video, now (the timer does this every
+        ``flush_interval_s``).
+
+        Each stream and the video are flushed even if another fails.
+
+        Raises
+        ------
+        Exception
+            The first failure (after everything else was flushed); see also :attr:`error`.
+        """
+        first: Exception | None = None
+        for step in (*(s.flush for s in self._streams), self._flush_video):
+            try:
+                step()
+            except Exception as e:
+                first = first or e
+        if first is not None:
+            raise first
+
+    def _flush_video(self) -> None:
+        """Close a segment whose frames waited too long in OpenCV's buffer; fsync the rest."""
         with self._video_lock:
-            if not self.closed:
+            if self._stopped:
+                return
+            try:
                 self._video.tick()
                 self._video.sync()
+            except OSError as e:
+                self._note_error(e)
+                raise
 
     # ------------------------------------------------------------------ ending
     def close(self, summary: Mapping | None = None) -> None:
-        """End the recording normally: status ``complete``. A second call does nothing."""
+        """End the recording normally: status ``complete``. A second call does nothing.
+
+        Raises
+        ------
+        OSError
+            If ``session.json`` could not be written: the status stays ``recording`` (on
+            disk and here) and ``close``/``abort`` may be called again. No records are
+            taken any more either way.
+        """
         self._finish(Status.COMPLETE, None, summary)
 
     def abort(self, reason: str, summary: Mapping | None = None) -> None:
-        """End the recording after a failure: status ``aborted`` with ``reason``."""
+        """End the recording after a failure: status ``aborted`` with ``reason``; raises as
+        :meth:`close` does."""
         self._finish(Status.ABORTED, str(reason), summary)
 
     def __enter__(self) -> SessionRecorder:
@@ -331,42 +423,62 @@ class SessionRecorder:
                 return
             if summary:
                 self._summary.update(F.jsonable(summary))
-            if reason is not None:
-                self._safe(lambda: self.record_event("aborted", reason))
-            self._stop.set()
-            self._flusher.join(timeout=10.0)
-            with self._video_lock:
-                self._status, self._reason = status, reason
-                self._safe(self._video.close)
-            for s in self._streams:
-                self._safe(s.close)
-            self._ended = datetime.now(UTC)
-            self._write_session_json()
+            if not self._stopped:
+                self._stop_recording(reason)
+            self._write_session_json(status, reason)  # raises: still recording, retry later
+            self._status, self._reason = status, reason
         self._update_index()
+
+    def _stop_recording(self, reason: str | None) -> None:
+        """Stop the timer and close every stream and the video (once; caller holds the state
+        lock); a step that fails is logged and the others still run."""
+        if reason is not None:
+            self._safe(lambda: self.record_event("aborted", reason))
+        self._stop.set()
+        self._flusher.join(timeout=10.0)
+        with self._video_lock:
+            self._stopped = True
+            self._safe(self._video.close)
+        for s in self._streams:
+            self._safe(s.close)
+        self._ended = datetime.now(UTC)
 
     def _safe(self, fn: Callable[[], object]) -> None:
         """Run an ending step; log its failure so that the rest of the session still closes."""
         try:
             fn()
-        except Exception:
+        except Exception as e:
+            if isinstance(e, OSError):
+                self._note_error(e)
             logger.exception("while ending session %s", self.folder)
 
+    def _note_error(self, error: BaseException) -> None:
+        """Keep the first write error (see :attr:`error`); log it the first time only."""
+        with self._error_lock:
+            if self._error is not None:
+                return
+            self._error = error
+        logger.error("session %s: writing failed, the session will be incomplete: %s",
+                     self.folder, error)
+
     # ------------------------------------------------------------------ internals
-    def _session_json(self) -> dict:
-        ended = self._ended
+    def _session_json(self, status: str, reason: str | None) -> dict:
+        ended, error = self._ended, self._error
         return {
             "format": F.FORMAT_NAME,
             "format_version": F.FORMAT_VERSION,
             "session_id": self.session_id,
             "created": self._created.isoformat(),
             "ended": None if ended is None else ended.isoformat(),
-            "status": self._status,
-            "abort_reason": self._reason,
+            "status": status,
+            "abort_reason": reason,
             "case_id": self.meta.case_id,
             "plan_id": self.meta.plan_id,
             "software_version": self.meta.software_version,
             "extra": F.jsonable(self.meta.extra),
             "summary": dict(self._summary),
+            "writer": dict(self._writer),
+            "write_error": None if error is None else f"{type(error).__name__}: {error}",
             "flush_interval_s": self.flush_interval_s,
             "units": {"length": "mm", "angle": "rad", "time": "s",
                       "em_pose": "em_T_tip (position of the tip sensor in em, quaternion wxyz)"},
@@ -378,14 +490,24 @@ class SessionRecorder:
                        "video_segments": self._video.segments_written},
         }
 
-    def _write_session_json(self) -> None:
-        write_json_atomic(self.folder / F.SESSION_JSON, self._session_json(), indent=2)
+    def _write_session_json(self, status: str | None = None, reason: str | None = None) -> None:
+        """Save ``session.json`` atomically, with ``status`` (default: the current one)."""
+        if status is None:
+            status, reason = self._status, self._reason
+        try:
+            write_json_atomic(self.folder / F.SESSION_JSON, self._session_json(status, reason),
+                              indent=2)
+        except OSError as e:
+            self._note_error(e)
+            raise
 
     def _flush_loop(self) -> None:
         while not self._stop.wait(self.flush_interval_s):
             try:
-                self.flush()
-            except Exception:  # keep flushing the other streams on the next tick
+                self.flush()  # flushes every stream it can, then raises the first failure
+            except OSError as e:  # kept in self.error (logged once); try again next tick
+                logger.debug("flushing session %s: %s", self.folder, e)
+            except Exception:
                 logger.exception("flushing session %s", self.folder)
 
     def _update_index(self) -> None:

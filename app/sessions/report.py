@@ -44,7 +44,7 @@ from app.pipeline.metrics import (
     target_errors_mm,
 )
 from app.sessions._svg import Series, chart
-from app.sessions.reader import read_session_json
+from app.sessions.reader import read_session_json, session_status
 
 __all__ = ["METRICS", "Report", "SessionFigures", "build_report", "format_metric",
            "perception_label", "report_html", "session_figures", "side_by_side", "write_report"]
@@ -167,7 +167,9 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
     """
     p = Path(folder)
     meta = read_session_json(p)
-    summary = meta.get("summary") or {}
+    summary = meta.get("summary")
+    if not isinstance(summary, dict):  # none, or not a mapping: no figures from it
+        summary = {}
     extra = meta.get("extra") or {}
     reg = _json(p / "registration.json")
     truth = _json(p / "ground_truth.json")
@@ -198,7 +200,7 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
         condition=str(extra.get("model") or extra.get("perceiver") or extra.get("backend")
                       or "-"),
         seed=seed if isinstance(seed, int) else None,
-        outcome=str(summary.get("outcome") or meta.get("status") or "-"),
+        outcome=str(summary.get("outcome") or session_status(meta) or "-"),
         landmarks_reached=None if landmarks is None else int(landmarks),
         completion_time_s=(_num(summary.get("completion_time_s"))  # completed surveys only
                            if summary.get("outcome") == "done" else None), rms_mm=rms,

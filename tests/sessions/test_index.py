@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sqlite3
 import threading
 from pathlib import Path
@@ -145,3 +146,89 @@ def test_session_outside_root_keeps_its_path(tmp_path: Path) -> None:
     e = index.get("elsewhere")
     assert Path(e.folder).is_absolute() and Path(e.folder) == (tmp_path / "elsewhere").resolve()
     assert index.folder_of("elsewhere") == (tmp_path / "elsewhere").resolve()
+
+
+def _patch_session_json(folder: Path, **values: object) -> None:
+    path = folder / "session.json"
+    path.write_text(json.dumps(dict(json.loads(path.read_text()), **values)))
+
+
+def test_sync_keeps_a_renamed_folder(tmp_path: Path) -> None:
+    index = SessionIndex(tmp_path)
+    record_synthetic(tmp_path / "s1", seconds=0.2, index=index)
+    (tmp_path / "s1").rename(tmp_path / "s1-renamed")  # still session id "s1" inside
+    assert index.sync() == (1, 1)
+    assert [(e.session_id, e.folder) for e in index.list()] == [("s1", "s1-renamed")]
+    assert index.sync() == (0, 0)
+    assert index.folder_of("s1") == tmp_path / "s1-renamed"
+
+
+def test_copied_folder_is_indexed_once_whichever_way_it_is_found(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    index = SessionIndex(tmp_path)
+    record_synthetic(tmp_path / "b-copy", seconds=0.2)
+    _patch_session_json(tmp_path / "b-copy", session_id="s1")
+    assert index.sync() == (1, 0)  # only the copy exists yet
+    shutil.copytree(tmp_path / "b-copy", tmp_path / "s1")  # the folder named as its id
+    shutil.copytree(tmp_path / "b-copy", tmp_path / "a-copy")
+    with caplog.at_level("WARNING", logger="app.sessions.index"):
+        assert index.sync() == (1, 0)  # the folder named as the id replaces the copy
+    assert [e.folder for e in index.list()] == ["s1"]
+    assert "session id s1 is in 3 folders: indexed s1" in caplog.text
+    assert index.sync() == (0, 0) and [e.folder for e in index.list()] == ["s1"]
+    assert index.rebuild() == 1 and [e.folder for e in index.list()] == ["s1"]
+    shutil.rmtree(tmp_path / "s1")  # no folder named as the id: the first by name
+    assert index.sync() == (1, 1) and [e.folder for e in index.list()] == ["a-copy"]
+    assert index.rebuild() == 1 and [e.folder for e in index.list()] == ["a-copy"]
+
+
+def test_values_of_the_wrong_type_are_indexed_empty_or_the_folder_skipped(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    odd = {"plan_dict": {"plan_id": {"a": 1}}, "ended_num": {"ended": 5},
+           "version_list": {"software_version": ["x"]},
+           "outcome_dict": {"summary": {"outcome": {"x": 1}, "landmarks_reached": 1e300}},
+           "huge_int": {"summary": {"target_error_mm": 10 ** 400, "landmarks_reached": 2.5}},
+           "negative": {"summary": {"landmarks_reached": -1, "rms_mm": True}}}
+    for name, values in odd.items():
+        record_synthetic(tmp_path / name, seconds=0.2)
+        _patch_session_json(tmp_path / name, **values)
+    record_synthetic(tmp_path / "status_num", seconds=0.2)
+    _patch_session_json(tmp_path / "status_num", status=3)
+    index = SessionIndex(tmp_path)
+    with caplog.at_level("WARNING", logger="app.sessions.index"):
+        assert index.rebuild() == len(odd)
+    assert "not indexed" in caplog.text and "status must be a string" in caplog.text
+    by_id = {e.session_id: e for e in index.list()}
+    assert sorted(by_id) == sorted(odd)  # status_num skipped, the others indexed
+    assert by_id["plan_dict"].plan_id is None and by_id["ended_num"].ended is None
+    assert by_id["version_list"].software_version is None
+    assert by_id["outcome_dict"].outcome == Status.COMPLETE
+    assert by_id["outcome_dict"].landmarks_reached is None
+    assert by_id["huge_int"].target_error_mm is None
+    assert by_id["huge_int"].landmarks_reached is None
+    assert by_id["negative"].landmarks_reached is None and by_id["negative"].rms_mm is None
+    (tmp_path / "sessions.db").unlink()
+    index = SessionIndex(tmp_path)
+    assert index.sync() == (len(odd), 0) and len(index.list()) == len(odd)
+
+
+def test_index_reports_a_recording_whose_writer_died_as_interrupted(tmp_path: Path) -> None:
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)
+    index = SessionIndex(tmp_path)
+    rec = SessionRecorder(tmp_path / "s", SessionMeta("c"))
+    assert index.update(tmp_path / "s").status == Status.RECORDING  # this process writes it
+    writer = json.loads((tmp_path / "s" / "session.json").read_text())["writer"]
+    assert writer["host"] == socket.gethostname() and writer["pid"] == os.getpid()
+    rec.close()
+    _patch_session_json(tmp_path / "s", status=Status.RECORDING, ended=None,
+                        writer=dict(writer, pid=int(child.stdout)))  # as a killed one leaves
+    assert index.sync() == (1, 0)  # indexed as recording: read again
+    e = index.get("s")
+    assert e.status == e.outcome == Status.INTERRUPTED
+    assert index.list(status=Status.INTERRUPTED) == [e]

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -128,3 +132,53 @@ def test_unreadable_result_is_a_note(session: Path) -> None:
     (session / "registration.json").write_text("{")
     s = load_session(session)
     assert s.results == {} and "registration.json is not readable JSON" in s.notes[0]
+
+
+@pytest.mark.parametrize("summary", ["bad", ["not", "a", "mapping"], 3])
+def test_summary_that_is_not_a_mapping_reads_as_empty_with_a_note(session: Path,
+                                                                  summary: object) -> None:
+    meta_path = session / "session.json"
+    meta_path.write_text(json.dumps(dict(json.loads(meta_path.read_text()), summary=summary)))
+    s = load_session(session)
+    assert s.summary == {} and s.status == Status.COMPLETE
+    assert any("summary is not a mapping" in n for n in s.notes)
+
+
+def _dead_pid() -> int:
+    """The id of a process of this host that has ended (and been waited for)."""
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)
+    return int(child.stdout)
+
+
+def _this_boot() -> str | None:
+    from app.sessions._format import writer_identity
+
+    return writer_identity()["boot_id"]
+
+
+@pytest.mark.parametrize("writer, want", [
+    ("dead", Status.INTERRUPTED),  # same host, process gone
+    ("alive", Status.RECORDING),  # this very process: still recording
+    ("elsewhere", Status.RECORDING),  # another host: cannot tell
+    (None, Status.RECORDING),  # an old folder without "writer" reads as before
+    ("rebooted", Status.INTERRUPTED),  # same host, another boot: whatever runs with that pid
+])
+def test_recording_status_of_a_dead_writer_on_this_host_is_interrupted(
+        session: Path, writer: str | None, want: str) -> None:
+    meta_path = session / "session.json"
+    meta = dict(json.loads(meta_path.read_text()), status=Status.RECORDING, ended=None)
+    me = {"host": socket.gethostname(), "pid": os.getpid(), "boot_id": _this_boot()}
+    if writer == "rebooted" and me["boot_id"] is None:
+        pytest.skip("this system has no boot id")
+    meta["writer"] = {"dead": dict(me, pid=_dead_pid()), "alive": me,
+                      "elsewhere": dict(me, host=me["host"] + "-other", pid=_dead_pid()),
+                      "rebooted": dict(me, boot_id="another-boot"), None: None}[writer]
+    if writer is None:
+        del meta["writer"]
+    meta_path.write_text(json.dumps(meta))
+    before = meta_path.read_bytes()
+    s = load_session(session)
+    assert s.status == want and s.meta["status"] == Status.RECORDING
+    assert any("interrupted" in n for n in s.notes)
+    assert meta_path.read_bytes() == before  # reported, never rewritten

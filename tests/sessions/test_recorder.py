@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -254,7 +255,9 @@ def kill_recorder(folder: Path, after_s: float) -> float:
 def test_killed_recorder_loses_at_most_one_second(tmp_path: Path) -> None:
     t_kill = kill_recorder(tmp_path / "s", after_s=2.4)
     with load_session(tmp_path / "s") as s:
-        assert s.status == Status.RECORDING
+        # the folder says "recording"; its writer (this host) is dead, so it reads interrupted
+        assert s.meta["status"] == Status.RECORDING and s.status == Status.INTERRUPTED
+        assert any("has ended: the recording was interrupted" in n for n in s.notes)
         em_lost = t_kill - s.em.t_s[-1]
         video_lost = t_kill - s.frames.t_s[-1]
         print(f"kill -9: EM lost {em_lost:.3f} s, video lost {video_lost:.3f} s")
@@ -275,3 +278,98 @@ def test_set_summary_saves_the_outcome_before_the_session_ends(tmp_path: Path) -
     assert meta["status"] == "recording"
     assert meta["summary"] == {"outcome": "done", "completion_time_s": 42.0}
     rec.close()
+
+
+def test_flush_flushes_every_stream_and_the_video_although_one_fails(tmp_path: Path) -> None:
+    from app.devices.base import RobotState
+
+    rec = SessionRecorder(tmp_path / "s", SessionMeta("c"), flush_interval_s=3600.0)
+    rec._video.max_at_risk_s = 0.0  # any frame in OpenCV's buffer is due: tick closes the segment
+
+    def broken(*, sync: bool = True) -> None:
+        raise OSError(errno.EIO, "Input/output error")
+
+    rec._em.flush = broken  # type: ignore[method-assign]  # only em.csv fails to flush
+    for i in range(5):
+        rec.record_robot_state(RobotState(float(i), 1.0 * i, 0.0, 0.0, 0.0))
+        rec.record_event("tick", t_s=float(i))
+        rec.record_frame(CameraFrame(float(i), frame_image(i), i))
+    with pytest.raises(OSError, match="Input/output"):  # the first failure, after the rest
+        rec.flush()
+    try:
+        with load_session(tmp_path / "s") as s:  # what a kill now would leave
+            assert len(s.robot) == 5 and len(s.events) == 5
+            assert len(s.frames) == 5  # the segment was closed, so its frames are on disk
+    finally:
+        rec._em.flush = lambda *, sync=True: None  # type: ignore[method-assign]
+        rec.close()
+
+
+def test_close_can_be_retried_when_session_json_cannot_be_written(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.sessions.recorder as recorder_module
+    from app.sessions import SessionIndex
+
+    index = SessionIndex(tmp_path)
+    rec = SessionRecorder(tmp_path / "s", SessionMeta("c"), index=index)
+    rec.record_event("hello", t_s=1.0)
+    real = recorder_module.write_json_atomic
+
+    def disk_full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recorder_module, "write_json_atomic", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        rec.close({"outcome": "reached"})
+    assert rec.status == Status.RECORDING and not rec.closed  # as session.json still says
+    assert json.loads((tmp_path / "s" / "session.json").read_text())["status"] == "recording"
+    assert isinstance(rec.error, OSError) and rec.error.errno == errno.ENOSPC
+    with pytest.raises(SessionError, match="closed"):  # the streams are closed all the same
+        rec.record_event("late")
+    monkeypatch.setattr(recorder_module, "write_json_atomic", real)
+    rec.close()  # space freed: the retry saves the ending
+    assert rec.status == Status.COMPLETE and rec.closed
+    meta = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert meta["status"] == Status.COMPLETE and meta["summary"] == {"outcome": "reached"}
+    assert "No space left" in meta["write_error"]
+    assert index.get("s").status == Status.COMPLETE
+    s = load_session(tmp_path / "s")
+    assert [e.kind for e in s.events] == ["hello"]
+    assert any("writing the session failed" in n and "No space left" in n for n in s.notes)
+
+
+def test_a_write_error_in_the_flush_timer_is_kept_in_error(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    rec = SessionRecorder(tmp_path / "s", SessionMeta("c"), flush_interval_s=0.02)
+    assert rec.error is None
+    real_fsync = os.fsync
+
+    def disk_full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", disk_full)
+    rec.record_event("hello", t_s=1.0)  # buffered: only the timer's flush can fail
+    deadline = time.monotonic() + 5.0
+    while rec.error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert isinstance(rec.error, OSError) and rec.error.errno == errno.ENOSPC
+    first = rec.error
+    rec.record_event("later", t_s=2.0)
+    rec.flush()  # writing works again, but records may have been lost: the error stays
+    assert rec.error is first
+    rec.close()
+    assert "No space left" in json.loads((tmp_path / "s" / "session.json").read_text())[
+        "write_error"]
+
+
+def test_session_json_names_its_writer(tmp_path: Path) -> None:
+    import socket
+
+    rec = SessionRecorder(tmp_path / "s", SessionMeta("c"))
+    writer = json.loads((tmp_path / "s" / "session.json").read_text())["writer"]
+    assert writer["host"] == socket.gethostname() and writer["pid"] == os.getpid()
+    assert writer["boot_id"] is None or isinstance(writer["boot_id"], str)
+    assert load_session(tmp_path / "s").status == Status.RECORDING  # its writer runs
+    rec.close()
+    assert json.loads((tmp_path / "s" / "session.json").read_text())["write_error"] is None

@@ -235,3 +235,20 @@ def test_sessions_show_what_perceived_in_the_table_and_the_html(tmp_path):
     assert rows["perception"] == (a.perception, "-")
     html = report_html(build_report([folder, old]))
     assert "<th>perception</th>" in html and "resnet18 160 px int8, 4 views" in html
+
+
+def test_figures_of_a_killed_session_with_an_odd_summary(tmp_path):
+    import subprocess
+    import sys
+
+    from app.sessions import Status
+
+    folder = record_synthetic(tmp_path / "s", seconds=0.2)[1].folder
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    meta = json.loads((folder / "session.json").read_text())
+    meta.update(status=Status.RECORDING, summary=["not", "a", "mapping"],
+                writer=dict(meta["writer"], pid=int(dead.stdout)))  # as a killed one leaves
+    (folder / "session.json").write_text(json.dumps(meta))
+    f = session_figures(folder)
+    assert f.outcome == Status.INTERRUPTED and f.landmarks_reached is None
