@@ -69,6 +69,26 @@ __all__ = [
 MAX_COORDINATE_MM = 1e5
 
 
+def outlier_fraction(residual_mm: NDArray, least: float, most: float, *,
+                     power: float = 3.0) -> float:
+    """The fraction of points to leave out of the fit: the ``f`` in ``[least, most]`` whose
+    kept points' RMS over their share to the ``power`` (``RMS(1 - f) / (1 - f) ** power``,
+    Phillips et al.'s fractional RMSD, 2007) is least. Points off the tree (a stretch in the
+    mouth, wall contacts) raise the RMS much faster than leaving them out shrinks the share."""
+    r = np.sort(np.asarray(residual_mm, dtype=np.float64))
+    r = r[np.isfinite(r)]
+    if len(r) < 3:
+        return least
+    keep = np.arange(1, len(r) + 1)
+    share = keep / len(r)
+    frmsd = np.sqrt(np.cumsum(r ** 2) / keep) / share ** power
+    ok = (share >= 1.0 - most - 1e-12) & (share <= 1.0 - least + 1e-12)
+    if not ok.any():
+        return least
+    best = int(np.flatnonzero(ok)[np.argmin(frmsd[ok])])
+    return float(1.0 - share[best])
+
+
 class RegistrationError(ValueError):
     """The trajectory cannot be registered (too few valid points, bad values)."""
 
@@ -82,6 +102,7 @@ class DaIcpConfig:
     neighbourhood_mm: float = 3.0
     k_candidates: int = 8
     trim_fraction: float = 0.1
+    max_trim_fraction: float = 0.4
     max_iterations: int = 100
     tolerance_mm: float = 0.01
     alpha_bounds: tuple[float, float] = (0.1, 1000.0)
@@ -336,6 +357,14 @@ def da_icp(trajectory_em: ArrayLike, centerline_ct: ArrayLike,
                      iterations=cfg.max_iterations, **opts)
     final = icp_batch(target, b, vb, fine["ct_T_em"], iterations=cfg.max_iterations,
                       fixed_alpha=0.0, **opts)
+    trim = cfg.trim_fraction
+    for _ in range(3):  # more off the tree than the fixed trim (a recording begun in the mouth)
+        wider = outlier_fraction(final["residual_mm"][0], cfg.trim_fraction, cfg.max_trim_fraction)
+        if wider <= trim + 0.01:
+            break
+        trim = wider
+        final = icp_batch(target, b, vb, final["ct_T_em"], iterations=cfg.max_iterations,
+                          fixed_alpha=0.0, **dict(opts, trim_fraction=trim))
     t = final["ct_T_em"][0]
     matched = None if ids is None else ids[final["match"][0]]
     quality = assess_quality(

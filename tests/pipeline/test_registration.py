@@ -13,6 +13,7 @@ from app.pipeline.registration import (
     DaIcpConfig,
     RegistrationError,
     da_icp,
+    outlier_fraction,
     principal_directions,
     thin_trajectory,
 )
@@ -337,6 +338,40 @@ def test_a_recording_begun_before_the_trachea_is_still_registered(tree, seed):
     res = da_icp(_place(path, em_T_ct, rng), c, t, trajectory_directions=tool_z @ em_T_ct[:3, :3].T,
                  centerline_branch_ids=ids, trachea_ct=trachea)
     assert _angle_deg(res.ct_T_em, em_T_ct) < 1.0 and res.confidence == "high"
+
+
+def test_outlier_fraction_leaves_out_what_is_off_the_tree():
+    rng = np.random.default_rng(0)
+    on = np.abs(rng.normal(0, 1.0, 800))  # residuals of points in their airways
+    off = np.linspace(3.0, 40.0, 200)  # a stretch going away from the tree: 20 %
+    assert outlier_fraction(on, 0.1, 0.4) == pytest.approx(0.1)  # none: the fixed trim
+    f = outlier_fraction(np.concatenate([on, off]), 0.1, 0.4)
+    assert 0.18 <= f <= 0.25
+    assert outlier_fraction(np.concatenate([on, off]), 0.1, 0.15) == pytest.approx(0.15)
+
+
+def test_samples_off_the_tree_beyond_the_fixed_trim_do_not_tilt_the_fit(tree):
+    # a quarter of the samples off the airways (wall contacts, a bad sensor stretch): 5-15 mm
+    # from the survey in random directions. A fixed 10 % trim keeps most of them and tilts the
+    # pose; the adaptive trim leaves them out
+    survey, z = _tool_axis_survey(tree)
+    c, t, ids = _centerline(tree)
+    adaptive, fixed = [], []
+    for seed in (1, 2, 3):
+        rng = np.random.default_rng(seed)
+        bad = rng.choice(len(survey), len(survey) // 4, replace=False)
+        off = rng.normal(size=(len(bad), 3))
+        path = survey.copy()
+        path[bad] += (off / np.linalg.norm(off, axis=1, keepdims=True)
+                      * rng.uniform(5, 15, (len(bad), 1)))
+        em_T_ct = _random_pose(rng)
+        args = dict(trajectory_directions=z @ em_T_ct[:3, :3].T, centerline_branch_ids=ids,
+                    trachea_ct=tree.by_name("Trachea").points)
+        traj = _place(path, em_T_ct, rng)
+        adaptive.append(_angle_deg(da_icp(traj, c, t, **args).ct_T_em, em_T_ct))
+        fixed.append(_angle_deg(da_icp(traj, c, t, config=DaIcpConfig(max_trim_fraction=0.1),
+                                       **args).ct_T_em, em_T_ct))
+    assert max(adaptive) < 0.3 and sum(adaptive) < 0.5 * sum(fixed)
 
 
 def test_a_glitch_sample_far_away_is_dropped_not_a_crash(tree):
