@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from app.pipeline.transforms import rotation_about_axis
 
 __all__ = ["MIN_AXIS_MM", "axis_starts", "trachea_starts"]
 
 MIN_AXIS_MM = 5.0  # trachea starts need the head and the trachea to span at least this
+SMOOTH_POINTS = 3.0  # Gaussian sigma, in thinned points (about 1 mm apart), for arc lengths
 
 
 def axis_starts(b: NDArray, c: NDArray, roll_steps: int) -> list[NDArray]:
@@ -42,8 +44,14 @@ def trachea_starts(b: NDArray, trachea_ct: NDArray, roll_steps: int,
     """Starts that put ``first_mm`` of the trajectory (the scope enters through the trachea)
     along the upper trachea, pointing distally, turned about it in ``roll_steps`` steps: its
     first ``first_mm``, and the ``first_mm`` after ``skips_mm`` each (a recording begun in the
-    mouth or the tube, before the trachea)."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(b, axis=0), axis=1))])
+    mouth or the tube, before the trachea).
+
+    Distances along the trajectory are measured on it smoothed over a few millimetres: the
+    tracker's noise zigzags the raw samples (0.5 mm of noise on 1 mm steps adds half to the
+    length), which would put every stretch short of where it belongs."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(
+        ndimage.gaussian_filter1d(b, sigma=SMOOTH_POINTS, axis=0, mode="nearest"), axis=0),
+        axis=1))])
     out: list[NDArray] = []
     for skip in skips_mm:
         if skip == 0.0 or arc[-1] > skip + first_mm:

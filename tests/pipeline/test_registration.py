@@ -374,6 +374,25 @@ def test_samples_off_the_tree_beyond_the_fixed_trim_do_not_tilt_the_fit(tree):
     assert max(adaptive) < 0.3 and sum(adaptive) < 0.5 * sum(fixed)
 
 
+def test_trachea_starts_skip_the_mouth_by_distance_travelled_not_by_noisy_arc(tree):
+    # 40 mm in the mouth, 40 degrees off the trachea, then the trachea, with 0.5 mm of
+    # tracker noise: the start taken 40 mm in must lie along the trachea (the noise's zigzag
+    # once made the raw arc half as long again, and that start half in the mouth, 38 deg off)
+    from app.pipeline._icp_starts import trachea_starts
+    from app.pipeline.registration import prepare_trajectory
+
+    trachea = tree.by_name("Trachea").points
+    axis = (trachea[-1] - trachea[0]) / np.linalg.norm(trachea[-1] - trachea[0])
+    side = np.cross(axis, [1.0, 0, 0])
+    bent = Rotation.from_rotvec(np.radians(40) * side / np.linalg.norm(side)).as_matrix() @ axis
+    path = np.concatenate([trachea[0] - np.arange(40.0, 0.0, -0.5)[:, None] * bent, trachea])
+    rng = np.random.default_rng(0)
+    em_T_ct = _random_pose(rng)
+    b = prepare_trajectory(_place(path, em_T_ct, rng), min_spacing_mm=1.0).points_em
+    starts = trachea_starts(b, trachea, 24, skips_mm=(40.0,))
+    assert min(_angle_deg(s, em_T_ct) for s in starts) < 10.0
+
+
 def test_a_glitch_sample_far_away_is_dropped_not_a_crash(tree):
     rng = np.random.default_rng(3)
     em_T_ct = _random_pose(rng)
