@@ -1,6 +1,7 @@
 """Benchmark: AMAPT perception on the simulated endoscope camera, with and without the gaze KL.
 
-``python bench/amapt.py --model KL.pt --ablation NOKL.pt`` draws held-out camera poses inside
+``python bench/amapt.py --model KL.pt --ablation NOKL.pt --tree PLAN/tree.json`` (the plan
+the weights were trained on; weights of another tree are refused) draws held-out camera poses inside
 the default phantom's generation 0-3 airways (seed ``--seed``, never used for training data),
 renders each with the simulator's camera (:class:`app.devices.sim.camera.SimCameraCore`: its
 own mucosa texture, highlights, vignetting, lens distortion and noise, unlike the training
@@ -327,6 +328,24 @@ HEADERS = ["variant", "prec", "views", "isVis_F1", "subVis_F1", "pos_mm", "orien
            "n_visible"]
 
 
+def _check_models_name_the_tree(models: dict, tree, tree_path) -> None:
+    """Exit when a model was trained on another airway tree than the labels' (the plan's with
+    ``--tree``, else the phantom's truth, whose ids are ordered otherwise): its ids would be
+    scored against other airways' labels, and the figures would mean nothing."""
+    from app.pipeline.amapt.model import read_model_tree
+    from app.pipeline.amapt.tree_match import match_tree
+
+    for name, path in models.items():
+        trained = read_model_tree(path)
+        why = None if trained is None else match_tree(trained, tree)
+        if why is not None:
+            labels = f"--tree {tree_path}" if tree_path else "the phantom's true tree"
+            raise SystemExit(f"{path} ({name}) was trained on another airway tree than the "
+                             f"labels' ({labels}: {why}); pass --tree PLAN/tree.json of the "
+                             "plan it was trained on (for the shipped weights, the default "
+                             "phantom's plan, e.g. out/plan1/tree.json)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", type=Path, help="model with the KL term (default: the shipped)")
@@ -385,6 +404,7 @@ def main() -> None:
         from app.pipeline.airway_tree import AirwayTree
 
         tree = AirwayTree.load(args.tree)
+    _check_models_name_the_tree(models, tree or _phantom()[0].tree, args.tree)
     try:  # PoseConfig checks the share
         poses = dataclasses.replace(MAIN_AIRWAYS, turn_fraction=args.turn_fraction)
     except ValueError as e:
