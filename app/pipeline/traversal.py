@@ -72,6 +72,9 @@ __all__ = [
 ]
 
 _MAX_TICK_S = 0.5  # the most one tick adds to the driving-time clocks (a pause adds no more)
+_AT_MM = 0.05  # a retraction target within this counts as reached (encoders and float sums
+#               stop a hair short: at the insertion floor, 1e-13 mm above it)
+_MAX_UNTIMED_TICKS = 20  # frames in a row without a valid time before the survey ends
 
 DEFAULT_LANDMARKS = ("RMB", "RUL", "BronInt", "RML", "RLL", "LMB", "LUL", "LLL")
 
@@ -111,6 +114,10 @@ def plan_route(tree: AirwayTree, landmarks: tuple[str, ...] = DEFAULT_LANDMARKS)
     for name in landmarks:
         target = names[name]
         ids.extend(tree.path(ids[-1], target)[1:])
+    # a route that ends going back up (the last landmarks are ancestors of an earlier one)
+    # ends where it turns round: those landmarks were reached on the way down
+    while len(ids) > 1 and ids[-1] == tree[ids[-2]].parent_id:
+        ids.pop()
     # a turn-round step: entered from its parent, left backwards (or the route ends there)
     steps = set()
     for k in range(1, len(ids)):
@@ -212,6 +219,7 @@ class _State:
     step_since_s: float = 0.0  # driven_s when the current route step began
     last_tick_s: float | None = None
     bend_target: tuple[float, float] | None = None  # the last steering command (advancing)
+    untimed_ticks: int = 0  # frames in a row whose time is not finite
 
 
 class TraversalController:
@@ -440,6 +448,13 @@ class TraversalController:
             return self._out(0.0, None, robot=robot)
         events: list[tuple[str, str]] = []
         self._robot = robot
+        if not math.isfinite(pred.t_s):  # a frame without a time: nothing can be timed by it
+            s.untimed_ticks += 1
+            if s.untimed_ticks >= _MAX_UNTIMED_TICKS:
+                return self.abort(f"{s.untimed_ticks} camera frames in a row without a valid "
+                                  "time: the camera's clock is broken")
+            return self._out(0.0, None, robot=robot)  # hold where it is meanwhile
+        s.untimed_ticks = 0
         # the last tick's steering command lives on only through an advance or a hold
         held, s.bend_target = s.bend_target, None
         if s.last_tick_s is not None:  # a pause or a takeover between ticks does not count
@@ -468,7 +483,7 @@ class TraversalController:
             return self.abort(f"{cfg.max_retract_s:g} s retracting without getting back "
                               f"({s.mode.value} in {self._name(self.current_id)})")
         if s.mode == Mode.BACKOFF:
-            if robot.insertion_mm > s.backoff_to_mm:
+            if robot.insertion_mm > s.backoff_to_mm + _AT_MM:
                 # retract, still turning toward the aim point when it is seen
                 bend = None
                 if pred.visible(self.current_id, cfg.visible_threshold):
@@ -494,7 +509,7 @@ class TraversalController:
             else:
                 leave_at = max(s.entry_mm.get(cur, 0.0) - cfg.backtrack_margin_mm,
                                cfg.min_insertion_mm)
-                if robot.insertion_mm > leave_at:
+                if robot.insertion_mm > leave_at + _AT_MM:
                     return self._out(-cfg.backtrack_velocity_mm_s, (0.0, 0.0), events)
                 s.step += 1
             s.mode = Mode.ADVANCE

@@ -89,6 +89,15 @@ def test_route_with_a_chosen_set_and_an_unknown_name():
         plan_route(tree, ("RUL", "RB1"))
 
 
+def test_a_route_that_ends_going_back_up_ends_at_its_turn_round():
+    # the last landmark an ancestor of the one before: reached on the way down already;
+    # the route ends where it turns round, not by driving back up into it
+    tree = small_tree()
+    route = plan_route(tree, ("RUL", "RMB"))
+    assert [tree[i].name for i in route.ids] == ["Trachea", "RMB", "RUL"]
+    assert [route.names[route.ids[k]] for k in route.landmark_steps] == ["RUL"]
+
+
 def test_steering_angles_turn_toward_the_point():
     assert steering_angles(np.array([0.0, 0.0, 10.0])) == (0.0, 0.0)
     pitch, yaw = steering_angles(np.array([10.0, 0.0, 10.0]))  # right of centre
@@ -215,6 +224,33 @@ def test_seen_and_lost_have_two_thresholds():
     assert out.mode == Mode.SEARCH
     out = c.step(wavering(1.4, 0.55), reading(1.4, 16.0))
     assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s > 0
+
+
+def test_a_back_off_at_the_insertion_floor_ends_there():
+    # a wall contact 1 mm in: the back-off stops at the floor (0 mm), which the robot reports
+    # a hair above (1e-13 mm: float sums, an encoder); it resumes, not retracts for ever
+    tree = small_tree()
+    cfg = ControllerConfig(backoff_mm=2.0, backoff_force_n=0.12)
+    c = TraversalController(tree, plan_route(tree), cfg)
+    seen = {0: (0, 0, 40.0)}
+    c.step(prediction(0.0, seen), reading(0.0, 1.0))
+    out = c.step(prediction(0.1, seen), reading(0.1, 1.0, contact=True, contact_force_n=0.2))
+    assert out.mode == Mode.BACKOFF
+    out = c.step(prediction(0.2, seen), reading(0.2, 2e-13))
+    assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s > 0
+
+
+def test_frames_without_a_valid_time_hold_then_end_the_survey():
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree))
+    seen = {0: (0, 0, 40.0)}
+    c.step(prediction(0.0, seen), reading(0.0, 10.0))
+    bad = replace(prediction(0.0, seen), t_s=math.nan)
+    for _ in range(19):  # a broken frame clock: hold, time does not run on it
+        out = c.step(bad, reading(0.1, 10.0))
+        assert out.mode == Mode.ADVANCE and out.insertion_velocity_mm_s == 0.0
+    out = c.step(bad, reading(0.1, 10.0))
+    assert out.mode == Mode.ABORTED and "without a valid time" in out.events[-1][1]
 
 
 def test_wall_contact_backs_off_then_resumes_and_grazing_only_slows():
