@@ -190,7 +190,9 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
         reference = None
     if reference is not None and tip.get("position_ct"):
         pos = np.asarray(tip["position_ct"], dtype=np.float64).reshape(-1, 3)
-        t_s = np.asarray(tip.get("t_s", np.arange(len(pos))), dtype=np.float64)
+        t_s = np.asarray(tip.get("t_s", ()), dtype=np.float64).reshape(-1)
+        if len(t_s) != len(pos):  # no times (a hand-made file): no error-over-time curve
+            t_s = np.zeros(0)
         err = reference.nearest(pos).distance_mm
         path_err = path_traversal_error(pos, reference)
     seed = extra.get("seed", extra.get("sim_seed"))
