@@ -10,7 +10,7 @@
    records the prediction (the controller gets it smoothed over frames:
    :class:`~app.pipeline.perception.PredictionSmoother`);
 3. reads the robot's state and, while running, steps the controller and sends its command
-   (clipped to the speed and bending limits), recording both.
+   (clipped to the speed, bending and insertion limits), recording both.
 
 Two ways to run it, with the same code:
 
@@ -31,10 +31,26 @@ Safety behaviour
   for perception the world and the watchdog's clock wait with it, for at most the driver's
   ``max_wait_s`` of wall time; the robot does not move meanwhile). If a fresh frame and prediction
   come within ``watchdog_recover_s`` (a transient stall) it resumes by itself, recorded;
-  after longer, the operator resumes. An emergency stop never resumes by itself.
+  after longer, the operator resumes. An emergency stop never resumes by itself. Perception
+  that is steadily slower than the watchdog does not stop and resume forever: a stall after
+  ``watchdog_max_recoveries`` automatic resumes within ``watchdog_recovery_window_s`` stays
+  stopped, with the reason "perception slower than the watchdog: N stalls in T s", until the
+  operator resumes or stops.
+- *EM tracker*: no valid EM sample for ``em_timeout_s`` while driving (armed by the first valid
+  sample after driving began; none at all within ``startup_grace_s`` counts too) stops the robot
+  and puts the autopilot in ``stopped`` with the reason (a survey without EM data cannot be
+  registered); it never resumes by itself: the operator resumes or stops.
 - *Emergency stop*: :meth:`emergency_stop` may be called from any thread; it calls
   ``Robot.stop()`` in the caller's thread before anything else, and no command is sent after it
   until :meth:`resume`.
+- *No waiting on devices*: the state lock is never held while a device or the recorder is
+  called, so a hung ``Robot.command()`` delays neither the watchdog's stop nor the return of
+  :meth:`emergency_stop`. Commands (and resumes) are serialised by a lock of their own that
+  stopping never takes; a command that was in flight while the robot was stopped is followed
+  by another ``Robot.stop()``, so it cannot restart the motion.
+- *Insertion range*: commands never advance beyond ``RobotLimits.insertion_range_mm``'s maximum
+  nor retract below its minimum (given the robot's reported insertion, the velocity is limited
+  to what reaches the bound within one control period, zero at or past it).
 - *Time limit*: past ``time_limit_s`` the survey ends (``aborted``), robot stopped.
 - *Wall contact and stuck*: the controller backs off, and aborts after repeated stuck events.
 - *Manual takeover*: :meth:`take_over` suspends the controller; :meth:`teleop` sends the
@@ -50,6 +66,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -98,13 +115,21 @@ class AutopilotState:
 
 @dataclass(frozen=True)
 class AutopilotConfig:
-    """Run-time limits (seconds, mm/s, radians)."""
+    """Run-time limits (seconds, mm/s, radians).
+
+    ``watchdog_max_recoveries`` automatic resumes within ``watchdog_recovery_window_s`` are
+    allowed; the next watchdog stop waits for the operator (0: never resume by itself).
+    ``em_timeout_s``: the longest time without a valid EM sample while driving.
+    """
 
     time_limit_s: float = 300.0
     watchdog_s: float = 0.2
     startup_grace_s: float = 3.0
     watchdog_recover_s: float = 2.0
+    watchdog_max_recoveries: int = 3
+    watchdog_recovery_window_s: float = 30.0
     watchdog_poll_s: float = 0.02
+    em_timeout_s: float = 1.0
     control_period_s: float = 1.0 / 30.0
     teleop_timeout_s: float = 0.5
     max_velocity_mm_s: float = 10.0
@@ -114,12 +139,16 @@ class AutopilotConfig:
 
     def __post_init__(self) -> None:
         for name in ("time_limit_s", "watchdog_s", "startup_grace_s", "watchdog_recover_s",
-                     "watchdog_poll_s",
+                     "watchdog_recovery_window_s", "watchdog_poll_s", "em_timeout_s",
                      "control_period_s",
                      "teleop_timeout_s", "max_velocity_mm_s", "max_bend_rad", "smoothing_alpha"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"AutopilotConfig.{name} must be positive, got {v}")
+        n = self.watchdog_max_recoveries
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError("AutopilotConfig.watchdog_max_recoveries must be an integer >= 0, "
+                             f"got {n!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,8 +205,16 @@ class Autopilot:
         self._smoother = PredictionSmoother(cfg.smoothing_alpha,
                                             threshold=cfg.controller.visible_threshold)
         self._clock = clock
-        self._lock = threading.RLock()  # state; never held while calling the perceiver
+        # state only, held briefly: never while calling the perceiver, a device or the recorder
+        self._lock = threading.RLock()
         self._tick_lock = threading.Lock()  # one tick at a time
+        # serialises robot.command() and robot.resume(); stopping never takes it
+        self._cmd_lock = threading.Lock()
+        # bumped before every robot.stop() this autopilot issues: a command or resume that was in
+        # flight meanwhile is followed by another stop (see _send)
+        self._gen_lock = threading.Lock()  # held only to bump the counter
+        self._stop_gen = 0
+        self._begun = False
         self._state = AutopilotState.IDLE
         self._reason: str | None = None
         self._t0: float | None = None
@@ -192,7 +229,10 @@ class Autopilot:
         self._first_frame_at = -math.inf
         self._watchdog_at: float | None = None  # a watchdog stop that may still recover
         self._watchdog_from = AutopilotState.RUNNING
+        self._recovered_stalls: deque[float] = deque()  # when each auto-resumed stall began
         self._last_pred_at = -math.inf
+        self._last_em_at = -math.inf  # when the last valid EM sample arrived (clock)
+        self._last_em_status: str | None = None  # the newest invalid sample's status
         self._teleop: RobotCommand | None = None
         self._teleop_at = -math.inf
         self._driving_since = -math.inf
@@ -208,12 +248,23 @@ class Autopilot:
 
     # --- life cycle ----------------------------------------------------------------------------
     def begin(self) -> None:
-        """Start the devices and the survey clock without threads (stepped mode)."""
+        """Start the devices and the survey clock without threads (stepped mode).
+
+        The devices start outside the state lock: an emergency stop pressed meanwhile returns at
+        once, and the autopilot then starts stopped.
+        """
         with self._lock:
-            if self._state != AutopilotState.IDLE:
+            if self._state != AutopilotState.IDLE or self._begun:
                 raise RuntimeError(f"the autopilot has already been started ({self._state})")
+            self._begun = True
+        try:
             for dev in (self.camera, self.tracker, self.robot):
                 dev.start()
+        except BaseException:
+            with self._lock:
+                self._begun = False  # still idle: may be started again
+            raise
+        with self._lock:
             now = self._clock()
             self._t0 = now
             self._driving_since = now
@@ -237,21 +288,36 @@ class Autopilot:
             if self._state not in (AutopilotState.RUNNING, AutopilotState.MANUAL):
                 raise RuntimeError(f"cannot pause while {self._state}")
             self._state = AutopilotState.PAUSED
-            self._hold()
+        self._hold(AutopilotState.PAUSED)
         self._event("pause", "paused by the operator")
 
     def resume(self) -> None:
-        """Continue after a pause, an emergency stop or a watchdog stop."""
-        with self._lock:
-            if self._state not in (AutopilotState.PAUSED, AutopilotState.STOPPED):
-                raise RuntimeError(f"cannot resume while {self._state}")
-            if self._state == AutopilotState.STOPPED:
+        """Continue after a pause, an emergency stop or a watchdog stop.
+
+        A stop that comes while the robot resumes wins: the robot is stopped again and the
+        autopilot stays ``stopped``.
+        """
+        with self._cmd_lock:  # after a command in flight, and before the next one
+            with self._lock:
+                if self._state not in (AutopilotState.PAUSED, AutopilotState.STOPPED):
+                    raise RuntimeError(f"cannot resume while {self._state}")
+                stopped, gen = self._state == AutopilotState.STOPPED, self._stop_gen
+            if stopped:
                 self.robot.resume()
-            self._estop_pending.clear()
-            self._watchdog_at = None
-            self._state = AutopilotState.RUNNING
-            self._reason = None
-            self._driving_since = self._clock()  # the watchdog grants a fresh window
+            with self._lock:
+                overtaken = self._stop_gen != gen or self._state not in (
+                    AutopilotState.PAUSED, AutopilotState.STOPPED)
+                if not overtaken:
+                    self._estop_pending.clear()
+                    self._watchdog_at = None
+                    self._recovered_stalls.clear()  # the operator's resume: a fresh count
+                    self._state = AutopilotState.RUNNING
+                    self._reason = None
+                    self._driving_since = self._clock()  # the watchdog grants a fresh window
+            if overtaken:
+                if stopped:
+                    self._stop_robot()  # the robot may have resumed after that stop
+                return
         self._event("resume", "resumed by the operator")
 
     def stop(self, reason: str = "stopped by the operator") -> None:
@@ -261,6 +327,7 @@ class Autopilot:
     def emergency_stop(self, reason: str = "emergency stop") -> None:
         """Stop the robot at once (safe from any thread); :meth:`resume` or :meth:`stop` next."""
         self._estop_pending.set()  # before the robot: a tick sending now sends nothing
+        self._bump_stop_gen()  # a command in flight now is followed by another stop
         try:
             self.robot.stop()
         except Exception as e:
@@ -284,7 +351,7 @@ class Autopilot:
             self._state = AutopilotState.MANUAL
             self._teleop, self._teleop_at = None, -math.inf
             self._driving_since = self._clock()
-            self._hold()
+        self._hold(AutopilotState.MANUAL)
         self._event("takeover", "manual control")
 
     def teleop(self, cmd: RobotCommand) -> None:
@@ -292,9 +359,13 @@ class Autopilot:
         with self._lock:
             if self._state != AutopilotState.MANUAL:
                 raise RuntimeError(f"teleoperation needs manual control (now {self._state})")
-            cmd = self._clip(cmd)
+            state = self._robot_state
+        if state is None:  # no tick has read it yet: the insertion range needs it
+            state = self.robot.state()
+        cmd = self._clip(cmd, state)
+        with self._lock:
             self._teleop, self._teleop_at = cmd, self._clock()
-            self._send(cmd)
+        self._send(cmd, AutopilotState.MANUAL)
 
     def hand_back(self) -> None:
         """Return control to the autonomous controller."""
@@ -303,7 +374,7 @@ class Autopilot:
                 raise RuntimeError(f"cannot hand back while {self._state}")
             self._state = AutopilotState.RUNNING
             self._driving_since = self._clock()
-            self._hold()
+        self._hold(AutopilotState.RUNNING)
         self._event("handback", "autonomous control")
 
     def wait(self, timeout_s: float | None = None) -> bool:
@@ -368,8 +439,7 @@ class Autopilot:
         cfg = self.config
         samples = self.tracker.read()
         if samples:
-            with self._lock:
-                self._samples.extend(samples)
+            self._note_em(samples)
             self._record("record_em_samples", samples)
         frame = self.camera.read(timeout_s=0.0 if self._stepped else cfg.control_period_s)
         now = self._clock()
@@ -413,10 +483,8 @@ class Autopilot:
                                                       state.contact, state.stuck,
                                                       state.contact_force_n))
         cmd = self._clip(RobotCommand(out.insertion_velocity_mm_s, 0.0, out.pitch_rad,
-                                      out.yaw_rad))
-        with self._lock:
-            if self._state == AutopilotState.RUNNING:  # an e-stop may have come meanwhile
-                self._send(cmd)
+                                      out.yaw_rad), state)
+        self._send(cmd, AutopilotState.RUNNING)  # not if a stop came meanwhile
         self._record_prediction(raw, out)
         for kind, message in out.events:
             self._event(kind, message)
@@ -428,43 +496,113 @@ class Autopilot:
             reason = next((m for k, m in out.events if k == "aborted"), "controller aborted")
             self._finish(AutopilotState.ABORTED, reason, estop=True)
 
+    def _note_em(self, samples: list[TrackerSample]) -> None:
+        """Keep a tracker read's samples and note when the newest valid one arrived."""
+        with self._lock:
+            self._samples.extend(samples)
+            if any(s.valid for s in samples):
+                self._last_em_at, self._last_em_status = self._clock(), None
+            else:
+                self._last_em_status = samples[-1].status
+
     # --- watchdog ------------------------------------------------------------------------------
     def check_watchdog(self) -> bool:
-        """Stop the robot if frames or predictions are stale while driving; True if it fired.
+        """Stop the robot if frames, predictions or EM samples are stale while driving; True if
+        it fired.
 
         Armed by the first camera frame after driving began (start, resume, takeover, hand
         back): the robot is not commanded before a prediction exists, so a camera that takes a
-        moment to start is not a fault, unless no frame comes within ``startup_grace_s``.
+        moment to start is not a fault, unless no frame comes within ``startup_grace_s``; the EM
+        check likewise arms on the first valid sample. The state lock is held only to decide:
+        the robot is stopped outside it, and the stop is marked recoverable (a transient stall)
+        only once the robot acknowledged it and no other stop came meanwhile.
         """
-        cfg = self.config
         with self._lock:
             if self._state not in AutopilotState.DRIVING:
                 return False
             now = self._clock()
-            since = self._driving_since
-            if self._last_frame_at < since:  # not armed yet
-                if now - since <= cfg.startup_grace_s:
-                    return False
-                what, age = "camera frame since driving began", now - since
-            else:
-                frame_age = now - self._last_frame_at
-                pred_age = now - max(self._last_pred_at, self._first_frame_at)
-                if frame_age <= cfg.watchdog_s and pred_age <= cfg.watchdog_s:
-                    return False
-                what = "camera frame" if frame_age > cfg.watchdog_s else "prediction"
-                age = max(frame_age, pred_age)
-            reason = f"watchdog: no {what} for {age * 1000:.0f} ms"
-            acknowledged = self._stop_robot()
-            self._watchdog_from, self._watchdog_at = self._state, now
+            fault = self._stale(now)
+            if fault is None:
+                return False
+            kind, reason, recoverable = fault
+            if recoverable:
+                reason, recoverable = self._limit_recoveries(now, reason)
+                kind = kind if recoverable else "watchdog_gave_up"
+            self._watchdog_from, self._watchdog_at = self._state, None
             self._state = AutopilotState.STOPPED
             self._reason = reason
-        self._event("watchdog", reason)
+            gen = self._bump_stop_gen()
+        acknowledged = self._call_stop()
+        if acknowledged and recoverable:
+            with self._lock:
+                if self._stop_gen == gen and self._state == AutopilotState.STOPPED:
+                    self._watchdog_at = now  # no e-stop or other stop since: may recover
+        self._event(kind, reason)
         if not acknowledged:  # a robot that may still move: end the survey, keep stopping it
             self._finish(AutopilotState.ABORTED, reason, estop=True)
         return True
 
+    def _stale(self, now: float) -> tuple[str, str, bool] | None:
+        """What is stale while driving (the caller holds ``_lock``), or None.
+
+        Returns the event kind, the reason and whether the stop may resume by itself: a camera
+        or perception stall may; a silent EM tracker does not (the operator resumes).
+        """
+        cfg = self.config
+        since = self._driving_since
+        if self._last_frame_at < since:  # not armed yet
+            if now - since > cfg.startup_grace_s:
+                return ("watchdog", f"watchdog: no camera frame since driving began for "
+                        f"{(now - since) * 1000:.0f} ms", True)
+        else:
+            frame_age = now - self._last_frame_at
+            pred_age = now - max(self._last_pred_at, self._first_frame_at)
+            if frame_age > cfg.watchdog_s or pred_age > cfg.watchdog_s:
+                what = "camera frame" if frame_age > cfg.watchdog_s else "prediction"
+                age = max(frame_age, pred_age)
+                return "watchdog", f"watchdog: no {what} for {age * 1000:.0f} ms", True
+        em_age = now - max(self._last_em_at, since)
+        limit = cfg.em_timeout_s if self._last_em_at >= since else max(cfg.em_timeout_s,
+                                                                       cfg.startup_grace_s)
+        if em_age > limit:
+            last = (f"last status: {self._last_em_status}" if self._last_em_status is not None
+                    else "no samples")
+            return ("em_lost", f"EM tracker: no valid sample for {em_age:.1f} s ({last}); the "
+                    "survey cannot be registered without it", False)
+        return None
+
+    def _limit_recoveries(self, now: float, reason: str) -> tuple[str, bool]:
+        """``reason`` and whether this stall may resume by itself (the caller holds ``_lock``).
+
+        Not after ``watchdog_max_recoveries`` automatic resumes within
+        ``watchdog_recovery_window_s``: perception steadily slower than the watchdog would
+        otherwise stop and resume forever, driving each time on a stale prediction.
+        """
+        cfg = self.config
+        recent = self._recovered_stalls
+        while recent and now - recent[0] > cfg.watchdog_recovery_window_s:
+            recent.popleft()
+        if len(recent) < cfg.watchdog_max_recoveries:
+            return reason, True
+        n = len(recent) + 1
+        span = now - recent[0] if recent else 0.0
+        return (f"perception slower than the watchdog: {n} stalls in {span:.1f} s ({reason}); "
+                "resume or stop", False)
+
+    def _bump_stop_gen(self) -> int:
+        """A new stop generation (before each ``robot.stop()``); returns it."""
+        with self._gen_lock:
+            self._stop_gen += 1
+            return self._stop_gen
+
     def _stop_robot(self) -> bool:
-        """``robot.stop()``; False (and the error kept for the retries) when it raised."""
+        """``robot.stop()`` (a new stop generation first); False (and the error kept for the
+        retries) when it raised. Never called with ``_lock`` held."""
+        self._bump_stop_gen()
+        return self._call_stop()
+
+    def _call_stop(self) -> bool:
+        """``robot.stop()`` itself; False (and the error kept for the retries) when it raised."""
         try:
             self.robot.stop()
         except Exception as e:  # any error: the robot may still be moving
@@ -481,22 +619,32 @@ class Autopilot:
 
     def _recover_from_watchdog(self, frame_at: float) -> None:
         """Resume by itself after a watchdog stop when a fresh frame and its prediction came
-        within ``watchdog_recover_s`` (a transient stall); later, the operator resumes."""
-        with self._lock:
-            at = self._watchdog_at
-            if self._state != AutopilotState.STOPPED or at is None or frame_at <= at:
-                return
-            if self._estop_pending.is_set() or self._stop_unacked is not None:
-                return  # an emergency stop came meanwhile, or the stop never took
-            self._watchdog_at = None
-            if self._clock() - at > self.config.watchdog_recover_s:
-                return
+        within ``watchdog_recover_s`` (a transient stall); later, the operator resumes. A stop
+        that comes while the robot resumes wins (the robot is stopped again)."""
+        with self._cmd_lock:  # after a command in flight (a teleop), before the next one
+            with self._lock:
+                at = self._watchdog_at
+                if self._state != AutopilotState.STOPPED or at is None or frame_at <= at:
+                    return
+                if self._estop_pending.is_set() or self._stop_unacked is not None:
+                    return  # an emergency stop came meanwhile, or the stop never took
+                self._watchdog_at = None
+                if self._clock() - at > self.config.watchdog_recover_s:
+                    return
+                gen = self._stop_gen
             try:
                 self.robot.resume()
             except DeviceError:
                 return
-            self._state, self._reason = self._watchdog_from, None
-            self._driving_since = self._clock()
+            with self._lock:
+                overtaken = self._stop_gen != gen or self._state != AutopilotState.STOPPED
+                if not overtaken:
+                    self._state, self._reason = self._watchdog_from, None
+                    self._driving_since = self._clock()
+                    self._recovered_stalls.append(at)
+            if overtaken:
+                self._stop_robot()  # that stop may have reached the robot before the resume
+                return
         self._event("watchdog_recovered", "frames and predictions fresh again: resumed")
 
     def _watchdog_loop(self) -> None:
@@ -506,7 +654,7 @@ class Autopilot:
             try:
                 if self._stop_unacked is not None:
                     self._retry_stop()
-                elif self.finished:
+                elif self._finished.is_set():  # set only after the final stop was tried
                     break
                 else:
                     self.check_watchdog()
@@ -528,61 +676,104 @@ class Autopilot:
         return not self._threads
 
     # --- helpers -------------------------------------------------------------------------------
-    def _clip(self, cmd: RobotCommand) -> RobotCommand:
+    def _clip(self, cmd: RobotCommand, state: RobotState) -> RobotCommand:
+        """``cmd`` within the speed, roll, bending and insertion limits.
+
+        Parameters
+        ----------
+        cmd
+            The wanted command.
+        state
+            The robot's latest state: its ``insertion_mm`` bounds the insertion velocity so that
+            one control period at it stays inside ``RobotLimits.insertion_range_mm`` (no advance
+            at or beyond the maximum, no retraction at or below the minimum).
+        """
         cfg, lim = self.config, self.robot.limits
         v_max = min(cfg.max_velocity_mm_s, lim.max_insertion_velocity_mm_s)
         b_max = min(cfg.max_bend_rad, lim.max_bend_rad)
-        return RobotCommand(float(np.clip(cmd.insertion_velocity_mm_s, -v_max, v_max)),
+        lo_mm, hi_mm = lim.insertion_range_mm
+        ins, dt = state.insertion_mm, cfg.control_period_s
+        v_lo = -min(v_max, max(0.0, (ins - lo_mm) / dt))
+        v_hi = min(v_max, max(0.0, (hi_mm - ins) / dt))
+        return RobotCommand(float(np.clip(cmd.insertion_velocity_mm_s, v_lo, v_hi)),
                             float(np.clip(cmd.roll_rate_rad_s, -lim.max_roll_rate_rad_s,
                                           lim.max_roll_rate_rad_s)),
                             float(np.clip(cmd.pitch_rad, -b_max, b_max)),
                             float(np.clip(cmd.yaw_rad, -b_max, b_max)))
 
-    def _send(self, cmd: RobotCommand) -> None:
-        """Send a command (the caller holds ``_lock``); recorded with the robot's time.
-        Nothing is sent while an emergency stop is in force."""
-        if self._estop_pending.is_set():
-            return
-        self.robot.command(cmd)
-        self._last_cmd = cmd
-        t = self._robot_state.t_s if self._robot_state is not None else self._clock()
-        self._record("record_robot_command", t, cmd)
+    def _send(self, cmd: RobotCommand, when: str) -> bool:
+        """Send ``cmd`` if the autopilot is ``when`` and no emergency stop is in force; recorded
+        with the robot's time. True if the robot took it.
 
-    def _hold(self) -> None:
-        """Zero velocities, bend kept (the caller holds ``_lock``); ignores a stopped robot."""
+        Called without ``_lock`` (which is held only to check): commands are serialised by
+        ``_cmd_lock``, which no stop takes, so a hung ``robot.command()`` holds up neither the
+        watchdog nor an emergency stop. A stop that came while the command was in flight may
+        have reached the robot first: the robot is stopped again, so that command cannot restart
+        the motion; a robot that refused the command because that stop latched it is no error.
+        """
+        with self._cmd_lock:
+            with self._lock:
+                if self._estop_pending.is_set() or self._state != when:
+                    return False
+                gen = self._stop_gen
+            try:
+                self.robot.command(cmd)
+            except DeviceError:
+                if self._stop_gen != gen:  # stopped meanwhile: refused by the latched robot
+                    return False
+                raise
+            overtaken = self._stop_gen != gen
+            if overtaken:
+                self._stop_robot()
+            with self._lock:
+                self._last_cmd = cmd
+                t = self._robot_state.t_s if self._robot_state is not None else self._clock()
+        self._record("record_robot_command", t, cmd)
+        if overtaken:
+            self._event("stop_reissued", "a command was in flight during a stop: stopped again")
+        return not overtaken
+
+    def _hold(self, when: str) -> None:
+        """Zero velocities, bend kept, if the autopilot is ``when``; ignores a stopped robot."""
         st = self._robot_state
         cmd = RobotCommand(0.0, 0.0, st.pitch_rad if st else 0.0, st.yaw_rad if st else 0.0)
         try:
-            self._send(cmd)
+            self._send(cmd, when)
         except DeviceError:
             pass  # stopped or faulted: already not moving
 
     def _dead_man(self, now: float) -> None:
+        """Zero a manual command's velocities once no teleop came for ``teleop_timeout_s``."""
         with self._lock:
             cmd = self._teleop
             moving = cmd is not None and (cmd.insertion_velocity_mm_s != 0.0
                                           or cmd.roll_rate_rad_s != 0.0)
-            if moving and now - self._teleop_at > self.config.teleop_timeout_s:
-                self._teleop = replace(cmd, insertion_velocity_mm_s=0.0, roll_rate_rad_s=0.0)
-                self._send(self._teleop)
+            if not (moving and now - self._teleop_at > self.config.teleop_timeout_s):
+                return
+            self._teleop = cmd = replace(cmd, insertion_velocity_mm_s=0.0, roll_rate_rad_s=0.0)
+        self._send(cmd, AutopilotState.MANUAL)
 
     def _finish(self, state: str, reason: str, *, estop: bool) -> None:
+        """End the survey (once): the state first, then the robot stopped (or held), outside
+        ``_lock``; :meth:`wait` returns after that."""
         with self._lock:
             if self._state in AutopilotState.FINISHED:
                 return
-            if estop:
-                if not self._stop_robot():
-                    reason += (f"; the robot did not acknowledge the stop ({self._stop_unacked}):"
-                               " check it")
-            else:
-                try:
-                    self._hold()
-                except Exception as e:  # any error: stop it instead
-                    logger.warning("could not hold the robot (%s); stopping it", e)
-                    self._stop_robot()
             self._state = state
             self._reason = reason
             self._t_end = self._clock()
+        if estop:
+            if not self._stop_robot():
+                reason += (f"; the robot did not acknowledge the stop ({self._stop_unacked}):"
+                           " check it")
+                with self._lock:
+                    self._reason = reason
+        else:
+            try:
+                self._hold(state)
+            except Exception as e:  # any error: stop it instead
+                logger.warning("could not hold the robot (%s); stopping it", e)
+                self._stop_robot()
         self._event("end", reason, {"state": state,
                                     "landmarks_reached": self.controller.landmarks_reached})
         self._finished.set()

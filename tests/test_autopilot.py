@@ -52,11 +52,13 @@ class FakeCamera:
 
 class FakeTracker:
     def __init__(self, clock) -> None:
-        self.clock = clock
+        self.clock, self.live = clock, True
 
     def start(self) -> None: ...
 
     def read(self) -> list[TrackerSample]:
+        if not self.live:  # a sensor out of the field: only invalid samples
+            return [TrackerSample(self.clock(), None, False, "missing")]
         m = np.eye(4)
         m[2, 3] = -self.clock()
         return [TrackerSample(self.clock(), m, True), TrackerSample(self.clock(), None, False,
@@ -114,11 +116,11 @@ class StraightAhead:
         return prediction(t_s, {0: (0.0, 0.0, 40.0)})
 
 
-def make(clock=None, config=None, recorder=None):
+def make(clock=None, config=None, recorder=None, robot_cls=None, perceiver=None):
     clock = clock or Clock()
     tree = small_tree()
-    cam, trk, rob = FakeCamera(clock), FakeTracker(clock), FakeRobot(clock)
-    perc = StraightAhead()
+    cam, trk, rob = FakeCamera(clock), FakeTracker(clock), (robot_cls or FakeRobot)(clock)
+    perc = perceiver or StraightAhead()
     ap = Autopilot(cam, trk, rob, tree, plan_route(tree), perc, recorder=recorder,
                    config=config or AutopilotConfig(), clock=clock)
     return ap, clock, cam, rob, perc
@@ -414,3 +416,177 @@ def test_watchdog_recovery_never_releases_an_emergency_stop_pressed_meanwhile():
     cam.live = True
     run_ticks(ap, clock, 3)
     assert ap.state == AutopilotState.STOPPED and rob.stopped.is_set()  # still latched
+
+
+class HangingRobot(FakeRobot):
+    """A robot whose command() blocks while ``hang`` is set (a hung link) and whose stop() does
+    not latch (the worst case: a command arriving after a stop would drive again)."""
+
+    def __init__(self, clock) -> None:
+        super().__init__(clock)
+        self.hang, self.release, self.entered = (threading.Event(), threading.Event(),
+                                                 threading.Event())
+        self.ops: list[str] = []
+
+    def command(self, cmd: RobotCommand) -> None:
+        if self.hang.is_set():
+            self.entered.set()
+            self.release.wait(10.0)
+        self.ops.append("command")
+        self.commands.append(cmd)
+
+    def stop(self) -> None:
+        self.ops.append("stop")
+        super().stop()
+
+
+def hang_a_tick(ap, clock, rob) -> threading.Thread:
+    """Drive a little, then run one tick on a 'control' thread that hangs in command()."""
+    ap.begin()
+    run_ticks(ap, clock, 3)
+    rob.hang.set()
+    ticker = threading.Thread(target=run_ticks, args=(ap, clock, 1), name="control")
+    ticker.start()
+    assert rob.entered.wait(10.0), "the tick never commanded the robot"
+    return ticker
+
+
+def in_thread(fn, *args) -> list:
+    """Run ``fn`` on another thread; its result in a list, empty if it is still blocked after a
+    bound (5 s) far above the microseconds it needs."""
+    result: list = []
+    th = threading.Thread(target=lambda: result.append(fn(*args)))
+    th.start()
+    th.join(5.0)
+    return result
+
+
+def test_a_hung_robot_command_does_not_hold_up_the_watchdog():
+    ap, clock, _, rob, _ = make(config=AutopilotConfig(watchdog_s=0.2), robot_cls=HangingRobot)
+    ticker = hang_a_tick(ap, clock, rob)
+    try:
+        clock.t += 0.3  # the control thread is stuck in command(): no frame for 300 ms
+        assert in_thread(ap.check_watchdog) == [True], "the watchdog waited for command()"
+        assert ticker.is_alive() and rob.ops[-1] == "stop"  # stopped while still hung
+        assert ap.state == AutopilotState.STOPPED and "camera frame" in ap.status().reason
+    finally:
+        rob.release.set()
+        ticker.join(10.0)
+    # the hung command reached the (non-latching) robot after the stop: it is stopped again
+    assert rob.ops[-2:] == ["command", "stop"] and ap.state == AutopilotState.STOPPED
+
+
+def test_a_hung_robot_command_does_not_hold_up_an_emergency_stop_nor_restart_motion():
+    rec = EventKinds()
+    ap, clock, _, rob, _ = make(robot_cls=HangingRobot, recorder=rec)
+    ticker = hang_a_tick(ap, clock, rob)
+    try:
+        assert in_thread(ap.emergency_stop, "pressed") == [None], "the e-stop waited"
+        assert ticker.is_alive() and rob.ops[-1] == "stop"
+        assert ap.state == AutopilotState.STOPPED and ap.status().reason == "pressed"
+    finally:
+        rob.release.set()
+        ticker.join(10.0)
+    assert rob.ops[-2:] == ["command", "stop"] and "stop_reissued" in rec.kinds
+    assert ap.state == AutopilotState.STOPPED  # stopped, not failed
+    n = len(rob.ops)
+    run_ticks(ap, clock, 3)
+    assert len(rob.ops) == n  # nothing sent until the operator resumes
+    ap.resume()
+    run_ticks(ap, clock, 2)
+    assert ap.state == AutopilotState.RUNNING and rob.ops[-1] == "command"
+
+
+class EventKinds:
+    """A recorder that keeps the kinds of the events and ignores everything else."""
+
+    def __init__(self) -> None:
+        self.kinds: list[str] = []
+
+    def record_event(self, kind, message="", data=None, *, t_s=None) -> None:
+        self.kinds.append(kind)
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: None
+
+
+class SlowPerceiver(StraightAhead):
+    """Takes ``delay_s`` of the fake clock per frame (perception slower than the watchdog)."""
+
+    def __init__(self, clock, delay_s: float) -> None:
+        super().__init__()
+        self.clock, self.delay_s = clock, delay_s
+
+    def predict(self, image, t_s, frame_index):
+        self.clock.t += self.delay_s
+        return super().predict(image, t_s, frame_index)
+
+
+def test_perception_slower_than_the_watchdog_stops_for_good_after_a_few_recoveries():
+    clock, rec = Clock(), EventKinds()
+    perc = SlowPerceiver(clock, 0.3)
+    ap, clock, _, rob, _ = make(clock=clock, recorder=rec, perceiver=perc,
+                                config=AutopilotConfig(watchdog_s=0.2, watchdog_max_recoveries=3))
+    ap.begin()
+    run_ticks(ap, clock, 8)  # every frame 300 ms late: stall, resume, stall, ...
+    assert rec.kinds.count("watchdog_recovered") == 3 and "watchdog_gave_up" in rec.kinds
+    reason = ap.status().reason
+    assert reason.startswith("perception slower than the watchdog: 4 stalls in ")
+    assert ap.state == AutopilotState.STOPPED and rob.stopped.is_set()
+    perc.delay_s = 0.0
+    run_ticks(ap, clock, 5)  # fresh frames again: still the operator's decision
+    assert ap.state == AutopilotState.STOPPED and rob.stopped.is_set()
+    assert rec.kinds.count("watchdog_recovered") == 3
+    ap.resume()
+    run_ticks(ap, clock, 3)
+    assert ap.state == AutopilotState.RUNNING and rob.commands
+
+
+def test_commands_never_drive_beyond_the_insertion_range():
+    ap, clock, _, rob, _ = make()
+    lo, hi = rob.limits.insertion_range_mm
+    rob.insertion = hi
+    ap.begin()
+    run_ticks(ap, clock, 3)  # the controller wants to advance: fully inserted already
+    assert len(rob.commands) == 3 and all(c.insertion_velocity_mm_s == 0.0 for c in rob.commands)
+    rob.insertion = hi - 0.1  # 0.1 mm left: no more than that within one control period
+    run_ticks(ap, clock, 1)
+    v = rob.commands[-1].insertion_velocity_mm_s
+    assert 0.0 < v <= 0.1 / ap.config.control_period_s + 1e-9
+    ap.take_over()
+    rob.insertion = lo
+    run_ticks(ap, clock, 1)
+    ap.teleop(RobotCommand(-5.0))  # retracting below the minimum: refused
+    assert rob.commands[-1].insertion_velocity_mm_s == 0.0
+    ap.teleop(RobotCommand(5.0))  # advancing from it: allowed
+    assert rob.commands[-1].insertion_velocity_mm_s == 5.0
+
+
+def test_a_silent_em_tracker_stops_the_drive_and_says_why():
+    rec = EventKinds()
+    ap, clock, _, rob, _ = make(config=AutopilotConfig(em_timeout_s=1.0), recorder=rec)
+    ap.begin()
+    run_ticks(ap, clock, 5)
+    ap.tracker.live = False  # invalid samples only from now on
+    run_ticks(ap, clock, 14)  # 0.93 s without a valid sample: still driving
+    assert ap.state == AutopilotState.RUNNING and not rob.stopped.is_set()
+    run_ticks(ap, clock, 2)  # 1.07 s
+    assert ap.state == AutopilotState.STOPPED and rob.stopped.is_set() and "em_lost" in rec.kinds
+    reason = ap.status().reason
+    assert reason.startswith("EM tracker: no valid sample for 1.") and "missing" in reason
+    ap.tracker.live = True
+    run_ticks(ap, clock, 5)  # samples again: it does not resume by itself
+    assert ap.state == AutopilotState.STOPPED
+    ap.resume()
+    run_ticks(ap, clock, 3)
+    assert ap.state == AutopilotState.RUNNING and not rob.stopped.is_set()
+
+
+def test_the_em_check_waits_for_the_first_valid_sample_but_not_forever():
+    ap, clock, _, rob, _ = make(config=AutopilotConfig(em_timeout_s=1.0, startup_grace_s=3.0))
+    ap.tracker.live = False
+    ap.begin()
+    run_ticks(ap, clock, 29, dt=0.1)  # a tracker that takes 2.9 s to deliver: not a fault
+    assert ap.state == AutopilotState.RUNNING
+    run_ticks(ap, clock, 2, dt=0.1)
+    assert ap.state == AutopilotState.STOPPED and "EM tracker" in ap.status().reason
