@@ -54,6 +54,11 @@ if TYPE_CHECKING:
 
 __all__ = ["SessionMeta", "SessionRecorder", "new_session_folder", "write_result"]
 
+#: The longest a frame may wait in OpenCV's writer buffer before its segment is closed: a
+#: crash loses at most this much video (and the flush interval). 0.25 s made a segment
+#: of nearly every frame when perception ran at a few frames a second (126 files for 536).
+VIDEO_AT_RISK_S = 1.0
+
 logger = logging.getLogger(__name__)
 
 
@@ -250,7 +255,8 @@ class SessionRecorder:
         self._frames = _Stream(self.folder / F.FRAMES_CSV, F.FRAMES_HEADER, err)
         self._streams = (self._em, self._robot, self._pred, self._events, self._frames)
         self._video = SegmentedVideoWriter(self.folder, fps=camera_rate_hz,
-                                           max_at_risk_s=self.flush_interval_s / 2,
+                                           max_at_risk_s=max(VIDEO_AT_RISK_S,
+                                                             self.flush_interval_s),
                                            segment_frames=video_segment_frames)
         self._video_lock = threading.Lock()
         self._write_session_json()

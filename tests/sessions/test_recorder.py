@@ -25,6 +25,7 @@ from app.sessions import (
     new_session_folder,
     write_result,
 )
+from app.sessions.recorder import VIDEO_AT_RISK_S
 from tests.sessions.synthetic import assert_same_image, frame_image, record_synthetic
 
 REPO = Path(__file__).resolve().parents[2]
@@ -201,7 +202,9 @@ def test_flush_timer_makes_records_readable_without_close(tmp_path: Path) -> Non
     """Records older than a flush interval are on disk while the recorder is still open."""
     rec, want = record_synthetic(tmp_path / "s", seconds=1.0, close=False,
                                  flush_interval_s=0.2)
-    time.sleep(0.2 * 2.5)  # the timer has run twice: text flushed, video segment closed
+    # the timer has run: text flushed, and the video segment closed once its frames have
+    # waited VIDEO_AT_RISK_S in OpenCV's buffer (these tiny frames never overflow it)
+    time.sleep(VIDEO_AT_RISK_S + 0.2 * 2.5)
     try:
         s = load_session(tmp_path / "s")
         assert s.status == Status.RECORDING and "interrupted" in s.notes[0]
