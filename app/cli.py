@@ -49,6 +49,8 @@ def cmd_phantom(args: argparse.Namespace) -> int:
     from app.pipeline.preview import coronal_preview
 
     config = _phantom_config(args)
+    if args.out.exists() and not args.overwrite:  # before the build's seconds, not after
+        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
     log.info("building phantom seed %d at %s mm", config.seed, config.spacing_mm)
     phantom = build_phantom(config)
     out = write_phantom(phantom, args.out, overwrite=args.overwrite)
@@ -170,12 +172,14 @@ def cmd_register(args: argparse.Namespace) -> int:
                                     "centerline.csv; make one with spreg plan)")
     else:
         target = args.centerline
+    if args.out.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
     traj = read_trajectory_csv(args.trajectory)
     for note in traj.notes:
         print(f"note: {args.trajectory}: {note}", file=sys.stderr)
     cl = read_centerline_csv(target)
     res = da_icp(traj.positions_em, cl.points_ct, cl.directions,
-                 trajectory_directions=traj.tool_z_em(), trajectory_valid=traj.valid,
+                 trajectory_directions=traj.directions_em(), trajectory_valid=traj.valid,
                  centerline_branch_ids=cl.branch_ids,
                  trachea_ct=None if args.no_trachea_start else cl.trachea())
     out = write_result_json(args.out, res, trajectory_path=args.trajectory, target_path=target,
@@ -583,7 +587,8 @@ def _add_traverse_parser(sub) -> None:
                         "LLL)")
     p.add_argument("--time-limit", type=float, default=300.0, help="seconds simulated (300)")
     p.add_argument("--no-video", action="store_true", help="do not record the camera video")
-    p.add_argument("--case", help="case id for the session index (default: patient id)")
+    p.add_argument("--case", help="case id for the session index (default: ct- and a hash "
+                                  "of the CT's SeriesInstanceUID; no patient data)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_traverse)
 
@@ -591,7 +596,7 @@ def _add_traverse_parser(sub) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from app.ui.launch import build_demo, serve_forever
 
-    print("Preparing the embedded phantom (the first run builds and caches it, about 15 s)...")
+    print("Preparing the embedded phantom (the first run builds and caches it, about 12 s)...")
     app = build_demo(_phantom_config(args), host=args.host, port=args.port,
                      sessions_root=args.sessions, sim_seed=args.sim_seed)
     serve_forever(app, args.host)
@@ -700,7 +705,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--plan", type=Path, metavar="PLAN_DIR", help="use the plan's centerline.csv")
     p.add_argument("--out", type=Path, required=True, metavar="RESULT.json")
     p.add_argument("--no-trachea-start", action="store_true",
-                   help="do not assume the survey starts in the trachea (search all axes)")
+                   help="do not assume the survey starts in the trachea (search all axes; "
+                        "finds a wrong pose far more often, then flagged low confidence)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing RESULT.json")
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser(

@@ -324,17 +324,24 @@ def run_survey(plan: Plan, out_dir: str | os.PathLike, config: SurveyConfig | No
     return SurveyResult(Path(out_dir), status, reg, reg_error, truth_doc)
 
 
+def target_points(tree: AirwayTree) -> dict[str, list[float]]:
+    """The target error's points (LPS mm): the distal ends (bifurcations) of the
+    :data:`TARGET_AIRWAYS` that ``tree`` names, the paper's six."""
+    targets = {}
+    for name in TARGET_AIRWAYS:
+        try:
+            targets[name] = [float(v) for v in tree.by_name(name).points[-1]]
+        except (KeyError, ValueError):
+            continue
+    return targets
+
+
 def _ground_truth_doc(sim: SimSession, plan: Plan) -> dict:
     """The simulator's truth in JSON (matrices row-major, mm, seconds)."""
     gt = sim.world.ground_truth()
     ct_T_em = np.linalg.inv(gt.em_T_ct)
     ref = sim.truth.tree if sim.truth is not None else plan.tree
-    targets = {}
-    for name in TARGET_AIRWAYS:
-        try:
-            targets[name] = [float(v) for v in ref.by_name(name).points[-1]]
-        except (KeyError, ValueError):
-            continue
+    targets = target_points(ref)
     return {"format": "spreg-sim-ground-truth", "format_version": 1,
             "note": "the simulator's hidden truth, for evaluation only",
             "ct_T_em": ct_T_em.tolist(), "tip_T_cam": gt.tip_T_cam.tolist(),

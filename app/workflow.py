@@ -847,11 +847,19 @@ class Workflow:
         return self._registration
 
     def _target_error_mm(self) -> float | None:
-        """Mean error at the plan's landmarks of ct_T_em against the hidden truth (sim)."""
+        """Mean error of ct_T_em against the hidden truth (sim) at the targets the session
+        reports use (:func:`app.survey.target_points` of the reference tree: the paper's six
+        bifurcations), so that the page and a report give one number for one session."""
+        from app.survey import target_points
+
         truth, reg, plan = self._truth_em_T_ct, self._registration, self._plan
-        if truth is None or reg is None or plan is None or not plan.landmarks:
+        if truth is None or reg is None or plan is None:
             return None
-        p = np.array([lm.point_ct for lm in plan.landmarks], dtype=np.float64)
+        reference = self._report_reference()[0] or plan.tree
+        points = list(target_points(reference).values())
+        if not points:
+            return None
+        p = np.array(points, dtype=np.float64)
         back = transform_points(np.asarray(reg.ct_T_em) @ truth, p)
         return float(np.linalg.norm(back - p, axis=1).mean())
 

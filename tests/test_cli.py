@@ -230,6 +230,12 @@ def test_register_writes_the_result(survey_files, capsys):
     np.testing.assert_allclose(np.array(r["ct_T_em"]) @ em_T_ct, np.eye(4), atol=0.02 * 100)
     assert r["confidence"] == "high" and r["rms_mm"] < 1.5
     assert "confidence high" in capsys.readouterr().out
+    again = ["register", "--trajectory", str(d / "survey.csv"), "--centerline",
+             str(d / "centerline.csv"), "--out", str(out)]
+    before = out.read_bytes()
+    assert main(again) == 2 and "use --overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == before  # an earlier result is never replaced unasked
+    assert main([*again, "--overwrite"]) == 0
 
 
 def test_register_flags_a_trachea_only_survey(survey_files, capsys):

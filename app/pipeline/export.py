@@ -252,7 +252,7 @@ def _invert(a_T_b: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _refuse_existing(path: Path, overwrite: bool) -> None:
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists (pass overwrite to replace it)")
+        raise FileExistsError(f"{path} already exists (use --overwrite to replace it)")
 
 
 def _num(v: float) -> str:

@@ -2,10 +2,12 @@
 
 Trajectory CSV (EM samples, ``em`` frame)::
 
-    t,x,y,z,qw,qx,qy,qz[,quality][,valid]
+    t,x,y,z[,qw,qx,qy,qz][,quality][,valid]
 
-seconds, mm, and the unit quaternion of ``em_T_tip`` (scalar first). Empty or ``nan`` cells mark
-a sample without a pose (a dropout); ``valid`` (0/1), when present, is the tracker's own flag.
+seconds, mm, and the unit quaternion of ``em_T_tip`` (scalar first; all four columns or none:
+a tracker that exports positions only gives a trajectory without directions). Empty or
+``nan`` cells mark a sample without a pose (a dropout); ``valid`` (0/1), when present, is the
+tracker's own flag.
 
 Centerline CSV (``ct`` frame, LPS mm), as the plan writes it::
 
@@ -50,7 +52,8 @@ __all__ = [
 
 RESULT_FORMAT = "spreg-registration"
 RESULT_VERSION = 1
-_TRAJ_REQUIRED = ("t", "x", "y", "z", "qw", "qx", "qy", "qz")
+_TRAJ_REQUIRED = ("t", "x", "y", "z")
+_TRAJ_QUATERNION = ("qw", "qx", "qy", "qz")
 _CL_REQUIRED = ("x", "y", "z", "dx", "dy", "dz", "branch_id", "generation")
 
 
@@ -65,6 +68,11 @@ class Trajectory:
     quality: NDArray[np.float64]
     valid: NDArray[np.bool_]
     notes: tuple[str, ...] = ()  # what the reader did (a cut-short last row dropped)
+    has_orientation: bool = True  # False: the file had no quaternion columns
+
+    def directions_em(self) -> NDArray[np.float64] | None:
+        """:meth:`tool_z_em`, or None for a trajectory of positions only."""
+        return self.tool_z_em() if self.has_orientation else None
 
     def tool_z_em(self) -> NDArray[np.float64]:
         """(N, 3) the sensor's +z axis (distal) in ``em``; NaN rows where there is no pose."""
@@ -133,13 +141,21 @@ def read_trajectory_csv(path: str | os.PathLike) -> Trajectory:
     path = Path(path)
     header, rows = _read_rows(path, _TRAJ_REQUIRED, "trajectory")
     cols = {name: header.index(name) for name in header}
+    quats = [c for c in _TRAJ_QUATERNION if c in cols]
+    if quats and len(quats) < 4:
+        raise RegistrationError(f"{path}: quaternion column(s) {', '.join(quats)} without "
+                                f"{', '.join(c for c in _TRAJ_QUATERNION if c not in cols)}: "
+                                "give all four (qw,qx,qy,qz) or none")
     notes: list[str] = []
+    if not quats:
+        notes.append("no quaternion columns: the trajectory has no directions (DA-ICP by "
+                     "position alone)")
     if rows and len(rows[-1]) < len(header):  # a recording cut by a crash: its last line
         notes.append(f"dropped the last row ({len(rows[-1])} of {len(header)} cells: file cut "
                      "short)")
         rows = rows[:-1]
     data = np.full((len(rows), 10), np.nan)
-    names = (*_TRAJ_REQUIRED, "quality", "valid")
+    names = (*_TRAJ_REQUIRED, *_TRAJ_QUATERNION, "quality", "valid")
     for n, row in enumerate(rows):
         if len(row) < len(header):
             raise RegistrationError(f"{path}, line {n + 2}: {len(row)} cells, the header has "
@@ -154,10 +170,11 @@ def read_trajectory_csv(path: str | os.PathLike) -> Trajectory:
     if np.any(np.diff(t) < 0):
         raise RegistrationError(f"{path}, line {int(np.flatnonzero(np.diff(t) < 0)[0]) + 3}: "
                                 "time goes backwards (samples must be in time order)")
-    valid = np.all(np.isfinite(data[:, 1:8]), axis=1)
+    valid = np.all(np.isfinite(data[:, 1:8 if quats else 4]), axis=1)
     if "valid" in cols:
         valid &= data[:, 9] == 1
-    return Trajectory(t, data[:, 1:4], data[:, 4:8], data[:, 8], valid, tuple(notes))
+    return Trajectory(t, data[:, 1:4], data[:, 4:8], data[:, 8], valid, tuple(notes),
+                      has_orientation=bool(quats))
 
 
 def read_centerline_csv(path: str | os.PathLike) -> Centerline:

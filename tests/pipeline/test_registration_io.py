@@ -45,9 +45,22 @@ def test_trajectory_without_optional_columns(tmp_path):
     assert t.valid.all() and np.isnan(t.quality).all()
 
 
+def test_a_trajectory_of_positions_only_has_no_directions(tmp_path):
+    # a tracker that exports positions only (no orientation): registered by position alone
+    p = tmp_path / "traj.csv"
+    p.write_text("t,x,y,z\n0,1,2,3\n0.05,4,5,6\n0.1,,5,6\n")
+    t = read_trajectory_csv(p)
+    assert t.valid.tolist() == [True, True, False] and not t.has_orientation
+    assert t.directions_em() is None and "no quaternion columns" in t.notes[0]
+    with_q = tmp_path / "q.csv"
+    with_q.write_text(f"{HEADER}\n0,1,2,3,1,0,0,0\n")
+    assert read_trajectory_csv(with_q).directions_em().shape == (1, 3)
+
+
 @pytest.mark.parametrize(("text", "message"), [
     ("", "empty file"),
-    ("t,x,y,z,qw,qx,qy\n0,1,2,3,1,0,0\n", "missing column.*qz"),
+    ("t,x,y,z,qw,qx,qy\n0,1,2,3,1,0,0\n", "qw, qx, qy without qz"),
+    ("t,x,y\n0,1,2\n", "missing column.*z"),
     (f"{HEADER}\n0,1,2,three,1,0,0,0\n", "line 2, column z: 'three' is not a number"),
     (f"{HEADER}\n0,1,2,3,1,0,0,0\n1,1,2\n2,1,2,3,1,0,0,0\n", "line 3: 3 cells"),
     (f"{HEADER}\n1,1,2,3,1,0,0,0\n0.5,1,2,3,1,0,0,0\n", "line 3: time goes backwards"),
