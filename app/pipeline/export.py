@@ -304,6 +304,9 @@ def _from_json_doc(doc: object, where: str) -> ExportedTransform:
     if doc.get("format_version", _FORMAT_VERSION) != _FORMAT_VERSION:
         raise ExportError(f"{where}: format_version {doc.get('format_version')!r} is not "
                           f"{_FORMAT_VERSION}")
+    for key, want in (("format", _FORMAT), ("name", "ct_T_em"), ("matrix_layout", "row-major")):
+        if key in doc and doc[key] != want:  # e.g. a column-major copy would read transposed
+            raise ExportError(f"{where}: {key} must be {want!r}, got {doc[key]!r}")
     if "matrix" not in doc:
         raise ExportError(f"{where} has no 'matrix'")
     m = check_ct_T_em(doc["matrix"], f"{where} matrix")

@@ -312,6 +312,13 @@ def build_report(folders: Sequence[str | os.PathLike], *, reference: AirwayTree 
             notes.append(f"{ca} vs {cb}: {len(fa)} pairs of sessions with the same case and "
                          "seed")
             notes.extend(repeats)
+    if paired is not None:
+        few = sorted({c.n for c in paired[2].values() if 2 <= c.n <= 5})
+        if few:  # its smallest two-sided p is 2 / 2**n: 0.0625 for 5 pairs
+            least = ", ".join(f"{2 / 2 ** n:.3g} for {n}" for n in few)
+            notes.append(f"with {' or '.join(map(str, few))} pairs the Wilcoxon test cannot "
+                         "reach p < 0.05 whatever the differences (its smallest two-sided p "
+                         f"is 2 / 2^n: {least}); a p above 0.05 does not show the two alike")
     if reference is None:
         notes.append("path traversal error left out: no reference centerline was given")
     elif any(f.path_error is None for f in figures):

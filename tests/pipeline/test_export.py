@@ -127,6 +127,9 @@ def test_json_without_metadata_reads_defaults(ct_T_em: np.ndarray, tmp_path: Pat
     ("metadata", {"rms_mm": "1"}, "rms_mm must be a number"),
     ("metadata", {"created": 5}, "created must be text"),
     ("format_version", 2, "format_version"),
+    ("matrix_layout", "column-major", "matrix_layout must be 'row-major'"),
+    ("name", "em_T_ct", "name must be 'ct_T_em'"),
+    ("format", "other-transform", "format must be 'spreg-transform'"),
 ])
 def test_json_reader_refuses_bad_fields(field: str, value: object, message: str,
                                         ct_T_em: np.ndarray, tmp_path: Path) -> None:

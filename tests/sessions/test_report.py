@@ -126,6 +126,8 @@ def test_report_pairs_the_two_conditions_by_case_and_seed(tmp_path):
     # differences a - b: -1.0, -0.5, -2.0 -> mean -7/6
     assert rms.n == 3 and rms.mean_difference == pytest.approx(-7 / 6)
     assert math.isfinite(rms.t_test_p)
+    assert rms.wilcoxon_p == pytest.approx(0.25)  # all 3 one way: the least it can be
+    assert any("with 3 pairs the Wilcoxon test cannot reach p < 0.05" in n for n in rep.notes)
     assert comps["path_error_mean_mm"].mean_a == pytest.approx(2.0)  # offsets 1, 2, 3
     mean, sd, n = rep.means["rms_mm"]
     assert n == 6 and mean == pytest.approx(9.5 / 6)
