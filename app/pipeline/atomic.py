@@ -25,7 +25,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_dir", "remove_stale_temporaries", "restore_interrupted",
+__all__ = ["atomic_dir", "process_runs", "remove_stale_temporaries", "restore_interrupted",
            "write_bytes_atomic", "write_json_atomic", "write_text_atomic"]
 
 log = logging.getLogger(__name__)
@@ -98,12 +98,16 @@ def write_json_atomic(path: str | os.PathLike, obj: object, *, indent: int | Non
                                               allow_nan=False))
 
 
-def _pid_alive(pid: int) -> bool:
+def process_runs(pid: int) -> bool:
+    """Whether a process ``pid`` may be running on this machine (signal 0 checks, sends
+    nothing); True when it cannot be told (not POSIX: there ``os.kill`` would end it)."""
+    if pid == os.getpid() or os.name != "posix":
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except OSError:  # it exists but is not ours to signal
+    except OSError:  # it exists but is not ours to signal, or a pid out of range
         return True
     return True
 
@@ -127,7 +131,7 @@ def remove_stale_temporaries(folder: str | os.PathLike, *, min_age_s: float = 60
     now = time.time()
     for entry in root.iterdir():
         m = _TEMPORARY.match(entry.name)
-        if m is None or _pid_alive(int(m.group(1))):
+        if m is None or process_runs(int(m.group(1))):
             continue
         try:
             st = entry.lstat()
@@ -159,7 +163,7 @@ def restore_interrupted(path: str | os.PathLike) -> bool:
     stale = []
     for old in final.parent.glob(f".{glob.escape(final.name)}.old-*"):
         pid = old.name.rsplit("-", 1)[-1]
-        if old.is_dir() and pid.isdigit() and not _pid_alive(int(pid)):
+        if old.is_dir() and pid.isdigit() and not process_runs(int(pid)):
             stale.append(old)
     if not stale:
         return False

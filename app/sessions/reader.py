@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.devices.base import CameraFrame, RobotCommand, RobotState, TrackerSample
+from app.pipeline.atomic import process_runs
 from app.pipeline.transforms import quaternion_to_matrix
 from app.sessions import _format as F
 from app.sessions._format import Event, PredictionRecord, SessionError, Status
@@ -263,22 +264,7 @@ def _writer_is_gone(writer: object) -> bool:
     boot = writer.get("boot_id")
     if isinstance(boot, str) and boot and me["boot_id"] not in (None, boot):
         return True  # the machine restarted since: that process is gone, whatever its pid
-    return not _process_runs(pid)
-
-
-def _process_runs(pid: int) -> bool:
-    """Whether a process ``pid`` exists on this machine (signal 0 checks, sends nothing)."""
-    if pid == os.getpid() or os.name != "posix":  # elsewhere os.kill would end the process
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # it exists, owned by another user
-        return True
-    except OSError:  # cannot tell (e.g. a pid out of range): say it may run
-        return True
-    return True
+    return not process_runs(pid)
 
 
 def load_session(folder: str | os.PathLike, *, check_video: bool = True) -> Session:
