@@ -101,15 +101,18 @@ class SimWorld:
     def __init__(self, anatomy: Anatomy, config: SimConfig | None = None) -> None:
         self.config = cfg = config or SimConfig()
         self._anatomy = anatomy
-        rng = np.random.default_rng(cfg.seed)
-        self._patient = SimPatient(anatomy, rng, max_translation_mm=cfg.max_translation_mm,
+        # One random stream per device, so the noise one device sees does not depend on how
+        # often another was sampled (e.g. which camera frames a caller's batches render).
+        self._patient = SimPatient(anatomy, np.random.default_rng(cfg.seed),
+                                   max_translation_mm=cfg.max_translation_mm,
                                    breathing=cfg.breathing, divergence_mm=cfg.divergence_mm)
         roll0 = (float(np.random.default_rng([cfg.seed, 7]).uniform(-np.pi, np.pi))
                  if cfg.scope_roll_rad is None else cfg.scope_roll_rad)
         self._robot = SimRobotCore(anatomy, limits=cfg.limits, model=cfg.robot,
                                    initial_roll_rad=roll0)
-        self._tracker = SimEmTrackerCore(rng, cfg.em)
-        self._camera = (SimCameraCore(anatomy.mesh.vertices, anatomy.mesh.faces, rng,
+        self._tracker = SimEmTrackerCore(np.random.default_rng([cfg.seed, 1]), cfg.em)
+        self._camera = (SimCameraCore(anatomy.mesh.vertices, anatomy.mesh.faces,
+                                      np.random.default_rng([cfg.seed, 2]),
                                       camera=cfg.camera, appearance=cfg.appearance)
                         if cfg.with_camera else None)
         self._tip_T_cam = np.eye(4)

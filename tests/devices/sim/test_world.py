@@ -389,3 +389,20 @@ def test_a_failed_driver_makes_the_devices_raise_instead_of_freezing(anatomy, mo
         with pytest.raises(DeviceError, match="the simulator stopped: .*contact solver"):
             read()
     dev.robot.stop()  # stopping still works
+
+
+def test_tracker_noise_does_not_depend_on_which_frames_are_rendered(anatomy):
+    """Each device has its own random stream: stepping one at a time (every frame rendered)
+    or in batches (most frames dropped) gives the same tracker samples, and the same patient."""
+    runs = []
+    for batch in (1, 10):
+        world = SimWorld(anatomy, SimConfig(seed=3, camera_rate_hz=30.0))
+        for _ in range(200 // batch):
+            world.step(batch)
+        poses = [(s.t_s, s.valid, None if s.em_T_tip is None else s.em_T_tip.tobytes())
+                 for s in world.devices().tracker.read()]
+        runs.append((poses, world.ground_truth().em_T_ct))
+    (one, truth_one), (batched, truth_batched) = runs
+    assert len(one) == 41  # 0.01 s, then every 0.05 s up to 2 s
+    assert one == batched
+    assert np.array_equal(truth_one, truth_batched)
