@@ -16,9 +16,13 @@ Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the fi
   value most slices carry is the reference and the refusal names the slices that differ.
   Slices are sorted by ``dot(ImagePositionPatient, normal)`` with ``normal = row x col``;
   InstanceNumber and file names are never used. Duplicate positions are refused.
-* Gantry tilt: when the step between slice positions is more than 0.5 degrees off the normal,
-  or GantryDetectorTilt is not 0, the series is refused ("gantry tilt of X degrees; resampling
-  tilted series is not supported"), since the voxel grid would be sheared.
+* Gantry tilt: when the step between slice positions is more than 0.5 degrees off the normal
+  (a sheared grid), every position must lie on one line (within the grid tolerance below) and
+  the tilt must be at most 30 degrees; the stack is then resampled onto the orthogonal grid of
+  its slice planes (:mod:`app.pipeline._dicom_tilt`) with a note. A GantryDetectorTilt that is
+  not 0 while the positions step along the normal is noted only: the positions and
+  orientation are the geometry (the images were reconstructed on tilted planes, or
+  reformatted).
 * A step over 1.5x the median is refused as missing slices; otherwise a slice position lying
   more than max(0.075 mm, 2 % of the step) off the least-squares uniform grid is refused as
   non-uniform spacing (positions written with 0.1 mm precision pass).
@@ -62,6 +66,7 @@ from app.pipeline._dicom_scan import (
     scan_headers,
     transfer_syntax,
 )
+from app.pipeline._dicom_tilt import untilt
 from app.pipeline.volume import CTLoadError, CTVolume, SeriesInfo, check_air
 
 __all__ = ["load_dicom_series"]
@@ -71,7 +76,8 @@ log = logging.getLogger(__name__)
 IOP_TOL = 1e-4  # direction cosines
 SPACING_TOL_MM = 1e-4  # PixelSpacing
 DUPLICATE_TOL_MM = 1e-3  # slice positions closer than this are the same slice
-MAX_TILT_DEG = 0.5
+MAX_TILT_DEG = 0.5  # a step further off the slice normal than this is a gantry tilt
+MAX_RESAMPLED_TILT_DEG = 30.0  # beyond what gantries tilt: refused as a broken series
 GAP_FACTOR = 1.5
 GRID_TOL_MM = 0.075  # a slice position may lie this far off the fitted uniform grid...
 GRID_TOL_FRACTION = 0.02  # ...or this fraction of the step, whichever is larger
@@ -359,8 +365,11 @@ def _check_shared(members: list[DicomHeader]) -> DicomHeader:
     return ref
 
 
-def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np.float64]]:
-    """Validate the slices' geometry; return them sorted along the normal, and ct_T_ijk."""
+def _geometry(members: list[DicomHeader], notes: list[str]
+              ) -> tuple[list[DicomHeader], NDArray[np.float64], float]:
+    """Validate the slices' geometry; return them sorted along the normal, ct_T_ijk (sheared
+    when the gantry was tilted) and the tilt in degrees (0 when not tilted); notes go into
+    ``notes``."""
     ref = _check_shared(members)
     shared = _shared(ref)
     iop0, ps0 = shared["orientation (ImageOrientationPatient)"][0], shared["PixelSpacing"][0]
@@ -384,7 +393,7 @@ def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np
             f"duplicate slice position {along[k]:.3f} mm along the normal in {a.name} and {b.name}",
             files=(str(a), str(b)),
         )
-    _check_tilt(order, pos, normal)
+    tilt = _check_tilt(order, pos, normal, notes)
     _check_spacing(order, along)
     t = np.eye(4)
     t[:3, 0] = row * ps0[1]
@@ -394,28 +403,56 @@ def _geometry(members: list[DicomHeader]) -> tuple[list[DicomHeader], NDArray[np
     # rounded to 0.1 mm still lie within the grid tolerance of this grid
     t[:3, 2] = (pos[-1] - pos[0]) / (len(pos) - 1)
     t[:3, 3] = pos[0]
-    return order, t
+    return order, t, tilt
 
 
-def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDArray) -> None:
+def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDArray,
+                notes: list[str]) -> float:
+    """The gantry tilt of the sorted positions ``pos`` (K, 3) in degrees (0 when within
+    MAX_TILT_DEG of the normal); refuses a tilt beyond MAX_RESAMPLED_TILT_DEG and tilted
+    positions that do not lie on one line; notes a GantryDetectorTilt the positions do not
+    show."""
     d = np.diff(pos, axis=0)
     cosines = np.clip(np.abs(d @ normal) / np.linalg.norm(d, axis=1), 0.0, 1.0)
     angles = np.degrees(np.arccos(cosines))
     worst = int(np.argmax(angles))
-    msg = "; resampling tilted series is not supported"
-    if angles[worst] > MAX_TILT_DEG:
+    if angles[worst] > MAX_RESAMPLED_TILT_DEG:
         raise CTLoadError(
             order[worst + 1].path,
-            f"gantry tilt of {angles[worst]:.2f} degrees (slice positions step off the "
-            f"slice normal){msg}",
+            f"slice positions step {angles[worst]:.2f} degrees off the slice normal, more than "
+            f"a gantry tilts ({MAX_RESAMPLED_TILT_DEG:g}): the series' geometry is broken",
         )
+    tags = set()
     for h in order:
         try:
-            tilt = float(h.ds.get("GantryDetectorTilt", 0) or 0)
+            tags.add(float(h.ds.get("GantryDetectorTilt", 0) or 0))
         except (TypeError, ValueError):
-            tilt = 0.0
-        if tilt != 0.0:
-            raise CTLoadError(h.path, f"gantry tilt of {tilt:g} degrees (GantryDetectorTilt){msg}")
+            pass
+    tag = max(tags - {0.0}, key=abs, default=0.0)
+    step = (pos[-1] - pos[0]) / (len(pos) - 1)
+    tilt = math.degrees(math.acos(min(1.0, abs(float(step @ normal)) / np.linalg.norm(step))))
+    if tilt <= MAX_TILT_DEG:
+        if angles[worst] > MAX_TILT_DEG:
+            raise CTLoadError(
+                order[worst + 1].path,
+                f"slice position steps {angles[worst]:.2f} degrees off the slice normal from "
+                f"{order[worst].path.name}, while the series as a whole is not tilted",
+            )
+        if tag:
+            notes.append(f"GantryDetectorTilt says {tag:g} degrees, but the slice positions "
+                         "step along the slice normal: the images are taken as positioned")
+        return 0.0
+    k = np.arange(len(pos))[:, None]
+    off = np.linalg.norm(pos - (pos[0] + k * step), axis=1)
+    tol = max(GRID_TOL_MM, GRID_TOL_FRACTION * float(np.linalg.norm(step)))
+    if np.max(off) > tol:
+        bad = int(np.argmax(off))
+        raise CTLoadError(
+            order[bad].path,
+            f"gantry tilt of {tilt:.2f} degrees with slice positions off one line "
+            f"({off[bad]:.3f} mm in {order[bad].path.name}): cannot resample the series",
+        )
+    return tilt
 
 
 def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> None:
@@ -616,8 +653,12 @@ def load_dicom_series(
             f"series {uid} has only a single slice; a CT volume needs at least two",
             files=(str(members[0].path),),
         )
-    order, ct_T_ijk = _geometry(members)
+    order, ct_T_ijk, tilt = _geometry(members, notes)
     hu = _read_hu(root, order)
+    if tilt:
+        hu, ct_T_ijk = untilt(hu, ct_T_ijk)
+        notes.append(f"gantry tilt of {tilt:.2f} degrees: each slice shifted within its plane "
+                     "onto an orthogonal grid (cubic interpolation)")
     if ignored:
         notes.append(f"ignored {ignored} non-DICOM or DICOMDIR file(s)")
     ds = order[0].ds

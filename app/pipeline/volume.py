@@ -180,8 +180,9 @@ def load_ct(path: object, *, series_uid: str | None = None) -> CTVolume:
     ------
     CTLoadError
         Whenever the input cannot be trusted; the message names the file and the problem. See
-        :mod:`app.pipeline._dicom` for the DICOM rules and refusals (gantry tilt, missing or
-        unevenly spaced slices, inconsistent orientation, corrupt files, ...),
+        :mod:`app.pipeline._dicom` for the DICOM rules and refusals (a gantry tilt beyond 30
+        degrees, missing or unevenly spaced slices, inconsistent orientation, corrupt files,
+        ...; a smaller tilt is resampled),
         :mod:`app.pipeline._safe_zip` for zips and :mod:`app.pipeline._ct_loaders` for image
         files.
     """

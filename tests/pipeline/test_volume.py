@@ -192,24 +192,94 @@ def test_inconsistent_pixel_spacing_refused(tmp_path: Path) -> None:
         load_ct(tmp_path)
 
 
-def test_gantry_tilt_from_geometry_refused(tmp_path: Path) -> None:
-    tilt = np.radians(12.0)  # positions step along y as well as z: a sheared stack
+def _linear_series(folder: Path, geom: SeriesGeometry, pos: np.ndarray,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """A series whose HU are a linear function of LPS position (rounded), at slice positions
+    ``pos``; returns (the function's gradient and offset as one (4,) vector, the sheared
+    ct_T_ijk the slices lie on)."""
+    grid = geom.ct_T_ijk()
+    grid[:3, 2] = (pos[-1] - pos[0]) / (len(pos) - 1)
+    grid[:3, 3] = pos[0]
+    coef = np.array([10.0, 20.0, 5.0, 1700.0])  # HU per mm of x, y, z, and at LPS 0
+    ijk = np.stack(np.meshgrid(*map(np.arange, geom.shape), indexing="ij"), -1).reshape(-1, 3)
+    lps = ijk @ grid[:3, :3].T + grid[:3, 3]
+    stored = np.rint(lps @ coef[:3] + coef[3] + 1024).reshape(geom.shape)
+    assert stored.min() > 0 and (stored - 1024).min() < -500
+    write_series(folder, stored.astype(np.uint16), geom, positions=pos)
+    return coef, grid
+
+
+@pytest.mark.parametrize("how", ["positions sheared", "planes tilted"])
+def test_a_gantry_tilted_series_is_resampled_onto_its_planes(tmp_path: Path, how: str) -> None:
+    tilt = np.radians(12.0)
+    k = np.arange(GEOM.shape[2])[:, None]
+    if how == "positions sheared":  # axial planes, positions stepping along y as well as z
+        geom = GEOM
+        pos = np.asarray(GEOM.origin) + k * 2.5 * np.array([0.0, np.sin(tilt), np.cos(tilt)])
+    else:  # planes tilted about x, positions stepping along the table (z)
+        geom = SeriesGeometry(iop=(1.0, 0.0, 0.0, 0.0, np.cos(tilt), np.sin(tilt)))
+        pos = np.asarray(GEOM.origin) + k * np.array([0.0, 0.0, 2.5])
+    coef, sheared = _linear_series(tmp_path, geom, pos)
+    vol = load_ct(tmp_path)
+    m = vol.ct_T_ijk[:3, :3]
+    gram = m.T @ m
+    np.testing.assert_allclose(gram - np.diag(np.diag(gram)), 0.0, atol=1e-9)  # orthogonal
+    np.testing.assert_allclose(vol.spacing_mm, [0.5, 0.75, 2.5 * np.cos(tilt)], atol=1e-9)
+    np.testing.assert_allclose(vol.ct_T_ijk[:3, :2], sheared[:3, :2], atol=1e-12)  # same planes
+    assert vol.shape[2] == GEOM.shape[2] and vol.shape[0] == GEOM.shape[0]
+    assert vol.shape[1] == GEOM.shape[1] + 5  # 7 steps of 0.69 px, rounded up: nothing lost
+    assert any("gantry tilt of 12.00 degrees" in n for n in vol.info.notes)
+    # every voxel a slice covers holds the function at its position; the rest is the minimum
+    ijk = np.stack(np.meshgrid(*map(np.arange, vol.shape), indexing="ij"), -1).reshape(-1, 3)
+    lps = ijk @ m.T + vol.ct_T_ijk[:3, 3]
+    src = (lps - sheared[:3, 3]) @ np.linalg.inv(sheared[:3, :3]).T
+    covered = np.all((src > -1e-6) & (src < np.array(GEOM.shape) - 1 + 1e-6), axis=1)
+    hu = np.asarray(vol.hu)[tuple(ijk.T)].astype(np.float64)
+    ni, nj, nk = GEOM.shape
+    assert covered.sum() >= ni * (nj - 1) * nk  # each slice's whole extent, but for rounding
+    err = np.abs(hu - (lps @ coef[:3] + coef[3]))
+    inner = np.all((src > 2) & (src < np.array(GEOM.shape) - 3), axis=1)
+    np.testing.assert_array_less(err[covered], 2.0)  # the spline bends a little at the edges
+    np.testing.assert_array_less(err[covered & inner], 1.0)  # rounding of input and output
+    assert np.all(hu[~covered] == hu.min())
+
+
+def test_a_tilt_beyond_what_gantries_do_is_refused(tmp_path: Path) -> None:
+    tilt = np.radians(40.0)
     k = np.arange(GEOM.shape[2])[:, None]
     pos = np.asarray(GEOM.origin) + k * 2.5 * np.array([0.0, np.sin(tilt), np.cos(tilt)])
     _series(tmp_path, positions=pos)
-    with pytest.raises(
-        CTLoadError, match=r"gantry tilt of 12\.00 degrees.*resampling tilted series is not"
-    ):
+    with pytest.raises(CTLoadError, match=r"40\.00 degrees off the slice normal.*broken"):
         load_ct(tmp_path)
 
 
-def test_gantry_tilt_tag_refused(tmp_path: Path) -> None:
+def test_tilted_positions_off_one_line_are_refused(tmp_path: Path) -> None:
+    tilt = np.radians(12.0)
+    k = np.arange(GEOM.shape[2])[:, None]
+    pos = np.asarray(GEOM.origin) + k * 2.5 * np.array([0.0, np.sin(tilt), np.cos(tilt)])
+    pos[3, 0] += 1.0  # one slice 1 mm to the side
+    _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match=r"gantry tilt of .* off one line"):
+        load_ct(tmp_path)
+
+
+def test_one_slice_off_the_normal_in_an_untilted_series_is_refused(tmp_path: Path) -> None:
+    pos = GEOM.positions()
+    pos[3, 1] += 0.5  # one slice shifted within its plane
+    _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match=r"degrees off the slice normal from .*not tilted"):
+        load_ct(tmp_path)
+
+
+def test_a_gantry_tilt_tag_the_positions_do_not_show_is_noted(tmp_path: Path) -> None:
     def tag(k: int, ds: pydicom.Dataset) -> None:
         ds.GantryDetectorTilt = 7.5
 
-    _series(tmp_path, tweak=tag)
-    with pytest.raises(CTLoadError, match=r"gantry tilt of 7\.5 degrees \(GantryDetectorTilt"):
-        load_ct(tmp_path)
+    stored, _ = _series(tmp_path / "tagged", tweak=tag)
+    vol = load_ct(tmp_path / "tagged")
+    np.testing.assert_array_equal(vol.hu, stored.astype(np.int32) - 1024)
+    np.testing.assert_allclose(vol.ct_T_ijk, GEOM.ct_T_ijk(), atol=1e-9)
+    assert any("GantryDetectorTilt says 7.5 degrees" in n for n in vol.info.notes)
 
 
 def test_undecodable_compressed_transfer_syntax_refused(tmp_path: Path) -> None:
