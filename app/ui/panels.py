@@ -39,6 +39,9 @@ __all__ = ["ProcedurePanel", "drive_markdown", "step_markdown"]
 
 log = logging.getLogger(__name__)
 
+#: The receiver-frame dropdown's first entry: nothing chosen yet.
+CHOOSE_FRAME = "choose the receiver's frame"
+
 _ICON = {StepStatus.IDLE: "○", StepStatus.RUNNING: "◐", StepStatus.DONE: "●",
          StepStatus.FAILED: "✖"}
 
@@ -268,12 +271,19 @@ class ProcedurePanel:
             gui.add_markdown("\n".join(f"- `{s}`: {w}" for s, _, w in FORMATS.values()))
             self.igtl_host = gui.add_text("OpenIGTLink host", initial_value="127.0.0.1")
             self.igtl_port = gui.add_number("Port", initial_value=18944, min=1, max=65535, step=1)
-            self.igtl_frame = gui.add_dropdown("Receiver frame", tuple(PUSH_FRAMES),
-                                               initial_value=next(iter(PUSH_FRAMES)))
-            self._button(gui, "Push over OpenIGTLink", lambda c: self.workflow.push_igtl(
-                c, self.igtl_host.value, int(self.igtl_port.value),
-                em_input=PUSH_FRAMES[self.igtl_frame.value]), when=_accepted)
+            # no default: a matrix read in the wrong frame misplaces the CT by centimetres
+            self.igtl_frame = gui.add_dropdown("Receiver frame", (CHOOSE_FRAME, *PUSH_FRAMES),
+                                               initial_value=CHOOSE_FRAME)
+            self._button(gui, "Push over OpenIGTLink", self._push, when=_accepted)
             self.export_md = gui.add_markdown("")
+
+    def _push(self, client: Any) -> None:
+        frame = self.igtl_frame.value
+        if frame not in PUSH_FRAMES:
+            raise WorkflowError("no receiver frame chosen", "choose how the receiver reads the "
+                                "matrix: " + "; ".join(PUSH_FRAMES))
+        self.workflow.push_igtl(client, self.igtl_host.value, int(self.igtl_port.value),
+                                em_input=PUSH_FRAMES[frame])
 
     def _download(self, client: Any, fmt: str) -> None:
         f = self.workflow.export_download(client, fmt)

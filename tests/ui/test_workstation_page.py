@@ -265,6 +265,10 @@ def test_register_accept_export_tfm_and_failed_push(page, app, tmp_path):
     path = tmp_path / dl.value.suggested_filename
     dl.value.save_as(path)
     assert path.suffix == ".tfm" and "AffineTransform_double_3_3" in path.read_text()
+    click(page, app, "Push over OpenIGTLink")  # no receiver frame chosen: nothing is sent
+    text(page, "no receiver frame chosen")
+    page.locator("input[value=\"choose the receiver's frame\"]").first.click()
+    page.get_by_role("option", name="ct_T_em as is (LPS)").first.click()
     click(page, app, "Push over OpenIGTLink")  # nothing listens on 127.0.0.1:18944 here
     text(page, "cannot connect to OpenIGTLink server")
     text(page, "listens at that host and port")
