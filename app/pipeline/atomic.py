@@ -112,6 +112,23 @@ def process_runs(pid: int) -> bool:
     return True
 
 
+def process_start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started, in clock ticks since boot (Linux ``/proc/PID/stat``); None
+    when it cannot be told (no such process, not Linux). With the boot id it names one process
+    for good: a process id alone may be given to another process later."""
+    try:
+        stat = Path(f"/proc/{int(pid)}/stat").read_text(encoding="ascii", errors="replace")
+    except (OSError, ValueError):
+        return None
+    # "pid (comm) state ppid ...": comm may hold spaces and parentheses; starttime is the
+    # 22nd field, the 20th after the last ")"
+    fields = stat[stat.rfind(")") + 1:].split()
+    try:
+        return int(fields[19])
+    except (IndexError, ValueError):
+        return None
+
+
 _TEMPORARY = re.compile(r"^\..+\.(\d+)-[^.]+\.(tmp|partial)$")
 
 

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.pipeline.atomic import process_start_ticks
+
 __all__ = [
     "EM_HEADER",
     "Event",
@@ -80,8 +82,10 @@ def _boot_id() -> str | None:
 
 
 def writer_identity() -> dict:
-    """Who writes a session: ``{"host", "pid", "boot_id"}`` of this process (``session.json``)."""
-    return {"host": socket.gethostname(), "pid": os.getpid(), "boot_id": _boot_id()}
+    """Who writes a session: ``{"host", "pid", "boot_id", "started"}`` of this process
+    (``session.json``; ``started``: its start in clock ticks since boot, or None)."""
+    return {"host": socket.gethostname(), "pid": os.getpid(), "boot_id": _boot_id(),
+            "started": process_start_ticks(os.getpid())}
 
 
 def segment_name(segment: int) -> str:

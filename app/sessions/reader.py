@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.devices.base import CameraFrame, RobotCommand, RobotState, TrackerSample
-from app.pipeline.atomic import process_runs
+from app.pipeline.atomic import process_runs, process_start_ticks
 from app.pipeline.transforms import quaternion_to_matrix
 from app.sessions import _format as F
 from app.sessions._format import Event, PredictionRecord, SessionError, Status
@@ -253,8 +253,9 @@ def session_status(meta: dict) -> str:
 
 
 def _writer_is_gone(writer: object) -> bool:
-    """True if ``writer`` (``{"host", "pid", "boot_id"}``) names a process of this host that
-    has ended; False when it runs, is elsewhere, or cannot be told."""
+    """True if ``writer`` (``{"host", "pid", "boot_id", "started"}``) names a process of this
+    host that has ended (or whose process id another process now has); False when it runs,
+    is elsewhere, or cannot be told."""
     me = F.writer_identity()
     if not isinstance(writer, dict) or writer.get("host") != me["host"]:
         return False
@@ -264,7 +265,12 @@ def _writer_is_gone(writer: object) -> bool:
     boot = writer.get("boot_id")
     if isinstance(boot, str) and boot and me["boot_id"] not in (None, boot):
         return True  # the machine restarted since: that process is gone, whatever its pid
-    return not process_runs(pid)
+    if not process_runs(pid):
+        return True
+    started, now = writer.get("started"), process_start_ticks(pid)
+    # the same pid started at another time is another process (pids are reused)
+    return (isinstance(started, int) and not isinstance(started, bool) and now is not None
+            and started != now)
 
 
 def load_session(folder: str | os.PathLike, *, check_video: bool = True) -> Session:

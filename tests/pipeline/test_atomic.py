@@ -13,6 +13,7 @@ import pytest
 
 from app.pipeline.atomic import (
     atomic_dir,
+    process_start_ticks,
     remove_stale_temporaries,
     write_bytes_atomic,
     write_json_atomic,
@@ -152,3 +153,17 @@ def test_temporaries_of_killed_writers_are_removed_and_nothing_else(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         [recent.name, running.name, "checkpoint.pt", ".notes.tmp"])
     assert remove_stale_temporaries(tmp_path / "missing") == 0
+
+
+@pytest.mark.skipif(not Path(f"/proc/{os.getpid()}/stat").exists(), reason="no /proc (not Linux)")
+def test_a_process_start_time_names_one_process():
+    """A child started after this process has a later start; an ended one has none."""
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        mine, theirs = process_start_ticks(os.getpid()), process_start_ticks(child.pid)
+        assert isinstance(mine, int) and isinstance(theirs, int) and theirs >= mine
+        assert process_start_ticks(child.pid) == theirs  # stable while it runs
+    finally:
+        child.kill()
+        child.wait()
+    assert process_start_ticks(child.pid) is None

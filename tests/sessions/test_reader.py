@@ -151,29 +151,33 @@ def _dead_pid() -> int:
     return int(child.stdout)
 
 
-def _this_boot() -> str | None:
-    from app.sessions._format import writer_identity
-
-    return writer_identity()["boot_id"]
-
-
 @pytest.mark.parametrize("writer, want", [
     ("dead", Status.INTERRUPTED),  # same host, process gone
     ("alive", Status.RECORDING),  # this very process: still recording
     ("elsewhere", Status.RECORDING),  # another host: cannot tell
     (None, Status.RECORDING),  # an old folder without "writer" reads as before
     ("rebooted", Status.INTERRUPTED),  # same host, another boot: whatever runs with that pid
+    ("pid reused", Status.INTERRUPTED),  # its pid runs, but started at another time
+    ("no start time", Status.RECORDING),  # a writer of before the start times: pid alone
 ])
 def test_recording_status_of_a_dead_writer_on_this_host_is_interrupted(
         session: Path, writer: str | None, want: str) -> None:
     meta_path = session / "session.json"
     meta = dict(json.loads(meta_path.read_text()), status=Status.RECORDING, ended=None)
-    me = {"host": socket.gethostname(), "pid": os.getpid(), "boot_id": _this_boot()}
+    from app.sessions._format import writer_identity
+
+    me = writer_identity()
+    assert me["host"] == socket.gethostname() and me["pid"] == os.getpid()
     if writer == "rebooted" and me["boot_id"] is None:
         pytest.skip("this system has no boot id")
+    if writer == "pid reused" and me["started"] is None:
+        pytest.skip("this system does not tell when a process started")
+    no_start = {k: v for k, v in me.items() if k != "started"}
     meta["writer"] = {"dead": dict(me, pid=_dead_pid()), "alive": me,
                       "elsewhere": dict(me, host=me["host"] + "-other", pid=_dead_pid()),
-                      "rebooted": dict(me, boot_id="another-boot"), None: None}[writer]
+                      "rebooted": dict(me, boot_id="another-boot"),
+                      "pid reused": dict(me, started=(me["started"] or 0) - 1),
+                      "no start time": no_start, None: None}[writer]
     if writer is None:
         del meta["writer"]
     meta_path.write_text(json.dumps(meta))

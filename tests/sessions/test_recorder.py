@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from app.devices.base import CameraFrame
+from app.pipeline.atomic import process_start_ticks
 from app.sessions import (
     SessionError,
     SessionMeta,
@@ -373,6 +374,7 @@ def test_session_json_names_its_writer(tmp_path: Path) -> None:
     writer = json.loads((tmp_path / "s" / "session.json").read_text())["writer"]
     assert writer["host"] == socket.gethostname() and writer["pid"] == os.getpid()
     assert writer["boot_id"] is None or isinstance(writer["boot_id"], str)
+    assert writer["started"] is None or writer["started"] == process_start_ticks(os.getpid())
     assert load_session(tmp_path / "s").status == Status.RECORDING  # its writer runs
     rec.close()
     assert json.loads((tmp_path / "s" / "session.json").read_text())["write_error"] is None
