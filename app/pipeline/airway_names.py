@@ -5,13 +5,18 @@ tools, each applied only when the topology allows it:
 
 - the root is the trachea; its two largest children (by subtree length) are the main bronchi,
   the right one (RMB) on the -x side;
+- unless the trachea's first branching is a side branch: a child whose subtree holds under a
+  quarter of the length below the trachea while the other child divides into two subtrees
+  lying to either side of it (each centroid at least 10 mm off it in x). That child is a
+  tracheal bronchus (or a blind spur: unnamed when it is shorter than 10 mm and does not
+  divide), the other the distal trachea, whose end is the main carina;
 - RMB -> RUL (subtree centroid highest) and BronInt (the other, larger remaining subtree);
 - BronInt -> RML (subtree centroid most anterior, -y) and RLL;
 - LMB -> LUL (subtree centroid higher) and LLL;
 - LUL -> Lingula (subtree centroid lower) and the upper division (unnamed).
 
 Segmental names are not assigned yet. Landmarks are the bifurcations at the distal ends of the
-trachea, RMB, BronInt, LMB and LUL.
+trachea (the distal trachea when there is one), RMB, BronInt, LMB and LUL.
 """
 
 from __future__ import annotations
@@ -70,10 +75,52 @@ def _centroid(tree: AirwayTree, bid: int) -> NDArray[np.float64]:
     return pts.mean(axis=0)
 
 
+#: A side branch of the trachea holds less than this share of the length below the trachea.
+SIDE_BRANCH_SHARE = 0.25
+#: The main bronchi's subtrees lie at least this far to either side of the carina (x, mm).
+MAIN_BRONCHI_SPREAD_MM = 10.0
+#: A side branch shorter than this that does not divide is a spur, not a bronchus (mm).
+SPUR_MM = 10.0
+
+
+def _side_branch_of_trachea(tree: AirwayTree) -> tuple[int, int] | None:
+    """(distal trachea, side branch) when the trachea's first branching is not the carina
+    (see the module rules), else None."""
+    kids = sorted(tree[0].child_ids, key=lambda c: _subtree_length(tree, c), reverse=True)
+    if len(kids) != 2:
+        return None
+    big, side = kids
+    below = _subtree_length(tree, big) + _subtree_length(tree, side)
+    if _subtree_length(tree, side) >= SIDE_BRANCH_SHARE * below:
+        return None
+    grand = sorted(tree[big].child_ids, key=lambda c: _subtree_length(tree, c), reverse=True)
+    if len(grand) < 2:
+        return None
+    x = float(tree[big].points[-1][0])
+    cx = sorted(float(_centroid(tree, g)[0]) for g in grand[:2])
+    if not (cx[0] <= x - MAIN_BRONCHI_SPREAD_MM and cx[1] >= x + MAIN_BRONCHI_SPREAD_MM):
+        return None
+    return big, side
+
+
 def name_branches(tree: AirwayTree) -> NamingResult:
     """Return ``tree`` with anatomical names, its landmarks, and notes on what was not named."""
     names: dict[int, str] = {0: "Trachea"}
     notes: list[str] = []
+    carina_branch, carina_name = 0, "Trachea"
+    side = _side_branch_of_trachea(tree)
+    if side is not None:
+        carina_branch, spur = side
+        carina_name = names[carina_branch] = "Distal trachea"
+        where = "right" if _centroid(tree, spur)[0] < tree[0].points[-1][0] else "left"
+        if tree[spur].child_ids or tree[spur].length_mm >= SPUR_MM:
+            names[spur] = "Tracheal bronchus"
+            notes.append(f"a tracheal bronchus ({where}) leaves the trachea "
+                         f"{tree[carina_branch].length_mm:.0f} mm above the main carina; check "
+                         "it in the 3D view")
+        else:
+            notes.append(f"a short blind branch ({tree[spur].length_mm:.0f} mm, {where}) leaves "
+                         "the trachea above the main carina (a diverticulum?); left unnamed")
 
     def two_largest(bid: int) -> list[int] | None:
         kids = list(tree[bid].child_ids)
@@ -84,7 +131,7 @@ def name_branches(tree: AirwayTree) -> NamingResult:
             notes.append(f"{names[bid]} has {len(kids)} children; naming the two largest")
         return sorted(kids, key=lambda c: _subtree_length(tree, c), reverse=True)[:2]
 
-    main = two_largest(0)
+    main = two_largest(carina_branch)
     if main:
         rmb, lmb = sorted(main, key=lambda c: _centroid(tree, c)[0])
         names[rmb], names[lmb] = "RMB", "LMB"
@@ -119,8 +166,10 @@ def name_branches(tree: AirwayTree) -> NamingResult:
                 names[min(kids, key=lambda c: _centroid(tree, c)[2])] = "Lingula"
     named = AirwayTree(tuple(replace(b, name=names.get(b.id)) for b in tree.branches))
     by_name = named.names
+    wanted = [(key, text, carina_name if name == "Trachea" else name)
+              for key, text, name in _LANDMARKS]
     landmarks = tuple(
         Landmark(key, text, by_name[name], tuple(float(v) for v in named[by_name[name]].points[-1]))
-        for key, text, name in _LANDMARKS if name in by_name and named[by_name[name]].child_ids
+        for key, text, name in wanted if name in by_name and named[by_name[name]].child_ids
     )
     return NamingResult(named, landmarks, tuple(notes))

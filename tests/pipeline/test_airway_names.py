@@ -29,3 +29,63 @@ def test_a_right_main_bronchus_without_a_rising_branch_names_no_upper_lobe():
     assert {"Trachea", "RMB", "LMB", "LUL", "LLL"} <= names
     assert not names & {"RUL", "BronInt", "RML", "RLL"}  # rather unnamed than misnamed
     assert any("lobectomy" in n for n in named.notes)
+
+
+# a tracheal bronchus: the trachea's first branching, 30 mm above the main carina, is a
+# right upper branch that divides; breadth-first ids as the planner makes them
+_TRACHEAL_BRONCHUS = {
+    0: ("", None, (0, 0, 0), (0, 0, -70)),
+    1: ("", 0, (0, 0, -70), (0, 0, -100)),
+    2: ("", 0, (0, 0, -70), (-18, 0, -62)),
+    3: ("", 1, (0, 0, -100), (-15, 0, -115)),
+    4: ("", 1, (0, 0, -100), (25, 0, -130)),
+    5: ("", 2, (-18, 0, -62), (-28, 0, -52)),
+    6: ("", 2, (-18, 0, -62), (-26, 5, -70)),
+    7: ("", 3, (-15, 0, -115), (-30, 0, -105)),
+    8: ("", 3, (-15, 0, -115), (-20, 0, -135)),
+    9: ("", 4, (25, 0, -130), (40, 0, -115)),
+    10: ("", 4, (25, 0, -130), (30, 0, -160)),
+    11: ("", 8, (-20, 0, -135), (-30, -10, -145)),  # RML: anterior
+    12: ("", 8, (-20, 0, -135), (-22, 0, -165)),
+}
+
+
+def test_a_tracheal_bronchus_moves_the_carina_to_the_distal_trachea():
+    named = name_branches(small_tree(_TRACHEAL_BRONCHUS))
+    got = {b.id: b.name for b in named.tree.branches}
+    assert got == {0: "Trachea", 1: "Distal trachea", 2: "Tracheal bronchus", 3: "RMB",
+                   4: "LMB", 5: None, 6: None, 7: "RUL", 8: "BronInt", 9: "LUL", 10: "LLL",
+                   11: "RML", 12: "RLL"}
+    carina = next(lm for lm in named.landmarks if lm.key == "carina")
+    assert carina.branch_id == 1 and carina.point_ct == (0.0, 0.0, -100.0)
+    assert any("tracheal bronchus (right)" in n and "30 mm above" in n for n in named.notes)
+
+
+def test_a_short_blind_spur_off_the_trachea_is_left_unnamed():
+    layout = {k: v for k, v in _TRACHEAL_BRONCHUS.items() if k not in (5, 6)}
+    layout[2] = ("", 0, (0, 0, -70), (-6, 0, -70))  # 6 mm, no children
+    layout = {new: layout[old] for new, old in enumerate(sorted(layout))}
+    layout = {k: (n, {None: None, 7: 5, 8: 6}.get(p, p), a, b) for k, (n, p, a, b) in
+              layout.items()}  # parents after renumbering: 7 -> 5, 8 -> 6
+    named = name_branches(small_tree(layout))
+    got = {b.id: b.name for b in named.tree.branches}
+    assert got[0] == "Trachea" and got[1] == "Distal trachea" and got[2] is None
+    assert {got[3], got[4]} == {"RMB", "LMB"}
+    assert any("diverticulum" in n for n in named.notes)
+
+
+def test_a_small_left_lung_is_not_taken_for_a_tracheal_bronchus():
+    """A left main bronchus with little below it (a collapsed lobe) leaves a right main
+    bronchus whose two subtrees both lie to the right: still the usual carina."""
+    small = {0: ("", None, (0, 0, 0), (0, 0, -100)),
+             1: ("", 0, (0, 0, -100), (-15, 0, -115)),
+             2: ("", 0, (0, 0, -100), (8, 0, -106)),
+             3: ("", 1, (-15, 0, -115), (-30, 0, -105)),
+             4: ("", 1, (-15, 0, -115), (-20, 0, -135)),
+             5: ("", 4, (-20, 0, -135), (-30, -10, -145)),
+             6: ("", 4, (-20, 0, -135), (-22, 0, -165))}
+    named = name_branches(small_tree(small))
+    got = {b.id: b.name for b in named.tree.branches}
+    assert got == {0: "Trachea", 1: "RMB", 2: "LMB", 3: "RUL", 4: "BronInt", 5: "RML",
+                   6: "RLL"}
+    assert next(lm for lm in named.landmarks if lm.key == "carina").branch_id == 0
