@@ -110,6 +110,47 @@ def test_a_tracheostomy_plans_like_the_airway_without_its_stoma(phantom, plan):
         assert a.key == b.key and np.linalg.norm(np.subtract(a.point_ct, b.point_ct)) < 3.0
 
 
+def _with_tracheal_bronchus(ct: CTVolume, trachea: np.ndarray, above_mm: float) -> CTVolume:
+    """The CT with a right tracheal bronchus: a 3 mm airway leaving the trachea ``above_mm``
+    above the carina, 24 mm up and to the right, dividing into two of 2 mm (walls of 1.2 mm at
+    +45 HU drawn in the lung only)."""
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(trachea, axis=0), axis=1))]
+    start = trachea[np.searchsorted(arc, arc[-1] - above_mm)]
+
+    def tube(a, d, length, r):
+        d = np.asarray(d, float) / np.linalg.norm(d)
+        return a, a + length * d, r
+
+    stem = tube(start, (-0.8, 0.05, 0.45), 24.0, 3.0)
+    tubes = [stem, tube(stem[1], (-0.9, -0.2, 0.5), 14.0, 2.0),
+             tube(stem[1], (-0.4, 0.3, 0.9), 14.0, 2.0)]
+    xyz = ct.ijk_to_ct(np.indices(ct.shape).reshape(3, -1).T)
+    near = np.linalg.norm(xyz - start, axis=1) < 50.0
+    lumen, wall = np.zeros(len(xyz), bool), np.zeros(len(xyz), bool)
+    for a, b, r in tubes:
+        ab = b - a
+        t = np.clip(((xyz[near] - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        d = np.linalg.norm(xyz[near] - (a + t[:, None] * ab), axis=1)
+        lumen[near] |= d <= r
+        wall[near] |= d <= r + 1.2
+    hu = np.asarray(ct.hu, dtype=np.int16).copy().reshape(-1)
+    hu[wall & ~lumen & (hu < -500) & (hu > -960)] = 45
+    hu[lumen] = -1000
+    return CTVolume(hu.reshape(ct.shape), ct.ct_T_ijk, ct.info)
+
+
+def test_a_tracheal_bronchus_is_named_and_the_carina_stays(phantom, plan):
+    # before, the tracheal bronchus was taken for the RMB and the distal trachea for the LMB
+    tb = make_plan(_with_tracheal_bronchus(phantom.ct, phantom.tree[0].points, 25.0))
+    names = tb.tree.names
+    assert {"Tracheal bronchus", "Distal trachea"} <= set(names)
+    assert set(names) - {"Tracheal bronchus", "Distal trachea"} == set(plan.tree.names)
+    assert tb.tree[names["Tracheal bronchus"]].parent_id == 0
+    assert any("tracheal bronchus (right)" in n for n in tb.notes)
+    for a, b in zip(tb.landmarks, plan.landmarks, strict=True):
+        assert a.key == b.key and np.linalg.norm(np.subtract(a.point_ct, b.point_ct)) < 3.0
+
+
 def test_save_and_load_round_trip(plan, tmp_path):
     out = save_plan(plan, tmp_path / "plan")
     back = load_plan(out)
