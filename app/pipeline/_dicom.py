@@ -16,13 +16,13 @@ Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the fi
   value most slices carry is the reference and the refusal names the slices that differ.
   Slices are sorted by ``dot(ImagePositionPatient, normal)`` with ``normal = row x col``;
   InstanceNumber and file names are never used. Duplicate positions are refused.
-* Gantry tilt: when the step between slice positions is more than 0.5 degrees off the normal
-  (a sheared grid), every position must lie on one line (within the grid tolerance below) and
-  the tilt must be at most 30 degrees; the stack is then resampled onto the orthogonal grid of
-  its slice planes (:mod:`app.pipeline._dicom_tilt`) with a note. A GantryDetectorTilt that is
-  not 0 while the positions step along the normal is noted only: the positions and
-  orientation are the geometry (the images were reconstructed on tilted planes, or
-  reformatted).
+* Slice positions must lie on one line: no coordinate further from the least-squares line
+  than the grid tolerance below. Gantry tilt: when that line's step is more than 0.5 degrees
+  off the normal (a sheared grid) and at most 30 degrees, the stack is resampled onto the
+  orthogonal grid of its slice planes (:mod:`app.pipeline._dicom_tilt`) with a note; beyond
+  30 degrees it is refused. A GantryDetectorTilt that differs from the positions' tilt is
+  noted only: the positions and orientation are the geometry (the images were reconstructed
+  on tilted planes, or reformatted).
 * A step over 1.5x the median is refused as missing slices; otherwise a slice position lying
   more than max(0.075 mm, 2 % of the step) off the least-squares uniform grid is refused as
   non-uniform spacing (positions written with 0.1 mm precision pass).
@@ -393,66 +393,86 @@ def _geometry(members: list[DicomHeader], notes: list[str]
             f"duplicate slice position {along[k]:.3f} mm along the normal in {a.name} and {b.name}",
             files=(str(a), str(b)),
         )
-    tilt = _check_tilt(order, pos, normal, notes)
+    tilt, origin, step = _check_tilt(order, pos, normal, notes)
     _check_spacing(order, along)
     t = np.eye(4)
     t[:3, 0] = row * ps0[1]
     t[:3, 1] = col * ps0[0]
-    # the first and last slice's positions, exact for exact positions (a least-squares step
-    # would add rounding noise of 1e-16 that planning is not indifferent to); positions
-    # rounded to 0.1 mm still lie within the grid tolerance of this grid
-    t[:3, 2] = (pos[-1] - pos[0]) / (len(pos) - 1)
-    t[:3, 3] = pos[0]
+    if tilt:  # resampled anyway: the least-squares line, free of the end slices' rounding
+        t[:3, 2], t[:3, 3] = step, origin
+    else:
+        # the first and last slice's positions, exact for exact positions (a least-squares
+        # step would add rounding noise of 1e-16 that planning is not indifferent to);
+        # positions rounded to 0.1 mm still lie within the grid tolerance of this grid
+        t[:3, 2] = (pos[-1] - pos[0]) / (len(pos) - 1)
+        t[:3, 3] = pos[0]
     return order, t, tilt
 
 
-def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDArray,
-                notes: list[str]) -> float:
-    """The gantry tilt of the sorted positions ``pos`` (K, 3) in degrees (0 when within
-    MAX_TILT_DEG of the normal); refuses a tilt beyond MAX_RESAMPLED_TILT_DEG and tilted
-    positions that do not lie on one line; notes a GantryDetectorTilt the positions do not
-    show."""
-    d = np.diff(pos, axis=0)
-    cosines = np.clip(np.abs(d @ normal) / np.linalg.norm(d, axis=1), 0.0, 1.0)
-    angles = np.degrees(np.arccos(cosines))
-    worst = int(np.argmax(angles))
-    if angles[worst] > MAX_RESAMPLED_TILT_DEG:
-        raise CTLoadError(
-            order[worst + 1].path,
-            f"slice positions step {angles[worst]:.2f} degrees off the slice normal, more than "
-            f"a gantry tilts ({MAX_RESAMPLED_TILT_DEG:g}): the series' geometry is broken",
-        )
-    tags = set()
+def _tilt_tag(order: list[DicomHeader], notes: list[str]) -> float:
+    """The largest GantryDetectorTilt of the slices in degrees (0 when absent); a malformed
+    value is noted and ignored."""
+    tags, bad = set(), set()
     for h in order:
+        raw = h.ds.get("GantryDetectorTilt", 0)
         try:
-            tags.add(float(h.ds.get("GantryDetectorTilt", 0) or 0))
+            value = float(raw or 0)
         except (TypeError, ValueError):
-            pass
-    tag = max(tags - {0.0}, key=abs, default=0.0)
-    step = (pos[-1] - pos[0]) / (len(pos) - 1)
-    tilt = math.degrees(math.acos(min(1.0, abs(float(step @ normal)) / np.linalg.norm(step))))
-    if tilt <= MAX_TILT_DEG:
-        if angles[worst] > MAX_TILT_DEG:
-            raise CTLoadError(
-                order[worst + 1].path,
-                f"slice position steps {angles[worst]:.2f} degrees off the slice normal from "
-                f"{order[worst].path.name}, while the series as a whole is not tilted",
-            )
-        if tag:
-            notes.append(f"GantryDetectorTilt says {tag:g} degrees, but the slice positions "
-                         "step along the slice normal: the images are taken as positioned")
-        return 0.0
-    k = np.arange(len(pos))[:, None]
-    off = np.linalg.norm(pos - (pos[0] + k * step), axis=1)
-    tol = max(GRID_TOL_MM, GRID_TOL_FRACTION * float(np.linalg.norm(step)))
+            value = math.nan
+        if math.isfinite(value):
+            tags.add(value)
+        else:
+            bad.add(str(raw))
+    if bad:
+        notes.append(f"GantryDetectorTilt is not one number ({', '.join(sorted(bad))}): ignored")
+    return max(tags - {0.0}, key=abs, default=0.0)
+
+
+def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDArray,
+                notes: list[str]) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """The gantry tilt of the sorted positions ``pos`` (K, 3): (degrees, 0 when within
+    MAX_TILT_DEG of the normal; the least-squares line's first position and step).
+
+    The positions' part within the slice plane must follow their distance along the normal on
+    one line (no coordinate further from the least-squares line than the grid tolerance:
+    positions written with 0.1 mm precision pass); how evenly they step along the normal is
+    :func:`_check_spacing`'s. Refuses a tilt beyond MAX_RESAMPLED_TILT_DEG; notes a
+    GantryDetectorTilt that differs from the positions' tilt.
+    """
+    along = pos @ normal
+    inplane = pos - along[:, None] * normal
+    design = np.stack([np.ones_like(along), along], axis=1)
+    (start, shear), *_ = np.linalg.lstsq(design, inplane, rcond=None)  # in-plane mm per mm
+    tilt = math.degrees(math.atan(float(np.linalg.norm(shear))))
+    off = np.max(np.abs(inplane - design @ np.stack([start, shear])), axis=1)
+    k = np.arange(len(pos), dtype=np.float64)
+    (a0, da), *_ = np.linalg.lstsq(np.stack([np.ones_like(k), k], axis=1), along, rcond=None)
+    tol = max(GRID_TOL_MM, GRID_TOL_FRACTION * float(da))
     if np.max(off) > tol:
         bad = int(np.argmax(off))
         raise CTLoadError(
             order[bad].path,
-            f"gantry tilt of {tilt:.2f} degrees with slice positions off one line "
-            f"({off[bad]:.3f} mm in {order[bad].path.name}): cannot resample the series",
+            f"slice positions off one line: {order[bad].path.name} lies {off[bad]:.3f} mm "
+            f"within its plane off the line through the others (tolerance {tol:.3f} mm)",
         )
-    return tilt
+    if tilt > MAX_RESAMPLED_TILT_DEG:
+        raise CTLoadError(
+            order[-1].path,
+            f"slice positions step {tilt:.2f} degrees off the slice normal, more than a gantry "
+            f"tilts ({MAX_RESAMPLED_TILT_DEG:g}): the series' geometry is broken",
+        )
+    tag = _tilt_tag(order, notes)
+    direction = shear + normal  # a position moves this much per mm along the normal
+    origin, step = start + a0 * direction, da * direction
+    if tilt <= MAX_TILT_DEG:
+        if tag:
+            notes.append(f"GantryDetectorTilt says {tag:g} degrees, but the slice positions "
+                         "step along the slice normal: the images are taken as positioned")
+        return 0.0, origin, step
+    if tag and abs(abs(tag) - tilt) > 1.0:
+        notes.append(f"GantryDetectorTilt says {tag:g} degrees, the slice positions "
+                     f"{tilt:.2f}: the positions are the geometry")
+    return tilt, origin, step
 
 
 def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> None:

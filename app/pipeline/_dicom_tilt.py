@@ -21,21 +21,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage as ndi
 
-__all__ = ["ORDER", "shear_deg", "untilt"]
+__all__ = ["ORDER", "untilt"]
 
 #: Cubic B-spline interpolation within each slice: on the default phantom tilted by 12 degrees
 #: it kept the small bronchi that linear interpolation's blur loses (branches detected 0.99
 #: against 0.95 of the untilted plan's, generations 0-6).
 ORDER = 3
-
-
-def shear_deg(ct_T_ijk: NDArray[np.float64]) -> float:
-    """Angle between the slice step (the k column) and the slice planes' normal, degrees."""
-    m = np.asarray(ct_T_ijk, dtype=np.float64)
-    normal = np.cross(m[:3, 0], m[:3, 1])
-    step = m[:3, 2]
-    cos = abs(float(normal @ step)) / (np.linalg.norm(normal) * np.linalg.norm(step))
-    return math.degrees(math.acos(min(1.0, cos)))
 
 
 def untilt(hu: NDArray, ct_T_ijk: NDArray[np.float64]) -> tuple[NDArray, NDArray[np.float64]]:
@@ -57,8 +48,10 @@ def untilt(hu: NDArray, ct_T_ijk: NDArray[np.float64]) -> tuple[NDArray, NDArray
     dv = float(step @ col) / float(col @ col)
     ni, nj, nk = hu.shape
     total_u, total_v = (nk - 1) * du, (nk - 1) * dv
-    i0, j0 = math.floor(min(0.0, total_u)), math.floor(min(0.0, total_v))
-    shape = (ni - i0 + math.ceil(max(0.0, total_u)), nj - j0 + math.ceil(max(0.0, total_v)), nk)
+    eps = 1e-6  # a shift of 1e-15 pixels (a fitted step's rounding) grows no row
+    i0, j0 = math.floor(min(0.0, total_u) + eps), math.floor(min(0.0, total_v) + eps)
+    shape = (ni - i0 + math.ceil(max(0.0, total_u) - eps),
+             nj - j0 + math.ceil(max(0.0, total_v) - eps), nk)
     # output voxel (i, j, k) lies at input (i + i0 - k du, j + j0 - k dv, k) of the sheared
     # grid: a shift within slice k, so each slice is interpolated on its own (and memory stays
     # that of one slice beside the two volumes)

@@ -258,17 +258,33 @@ def test_tilted_positions_off_one_line_are_refused(tmp_path: Path) -> None:
     k = np.arange(GEOM.shape[2])[:, None]
     pos = np.asarray(GEOM.origin) + k * 2.5 * np.array([0.0, np.sin(tilt), np.cos(tilt)])
     pos[3, 0] += 1.0  # one slice 1 mm to the side
-    _series(tmp_path, positions=pos)
-    with pytest.raises(CTLoadError, match=r"gantry tilt of .* off one line"):
+    _, paths = _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match=rf"off one line: {paths[3].name} lies 0\.8\d+ mm"):
         load_ct(tmp_path)
 
 
-def test_one_slice_off_the_normal_in_an_untilted_series_is_refused(tmp_path: Path) -> None:
+def test_one_slice_off_the_line_in_an_untilted_series_is_refused(tmp_path: Path) -> None:
     pos = GEOM.positions()
     pos[3, 1] += 0.5  # one slice shifted within its plane
-    _series(tmp_path, positions=pos)
-    with pytest.raises(CTLoadError, match=r"degrees off the slice normal from .*not tilted"):
+    _, paths = _series(tmp_path, positions=pos)
+    with pytest.raises(CTLoadError, match=rf"off one line: {paths[3].name} lies 0\.4\d+ mm"):
         load_ct(tmp_path)
+
+
+def test_a_tilted_series_with_positions_rounded_to_a_tenth_loads(tmp_path: Path) -> None:
+    """Positions written with 0.1 mm precision (as many scanners do) on thin slices: the
+    rounding is no reason to refuse, and the fitted tilt is the true one."""
+    tilt = np.radians(20.0)
+    geom = SeriesGeometry(shape=(16, 12, 24))
+    k = np.arange(geom.shape[2])[:, None]
+    pos = np.round(np.asarray(geom.origin) + k * 0.625 / np.cos(tilt)
+                   * np.array([0.0, np.sin(tilt), np.cos(tilt)]), 1)
+    _series(tmp_path, geom=geom, positions=pos)
+    vol = load_ct(tmp_path)
+    assert [n for n in vol.info.notes if "tilt" in n] == [
+        "gantry tilt of 19.92 degrees: each slice shifted within its plane onto an orthogonal "
+        "grid (cubic interpolation)"]  # 19.92: the rounded positions' own tilt
+    np.testing.assert_allclose(vol.spacing_mm[2], 0.625, atol=0.005)
 
 
 def test_a_gantry_tilt_tag_the_positions_do_not_show_is_noted(tmp_path: Path) -> None:
@@ -280,6 +296,15 @@ def test_a_gantry_tilt_tag_the_positions_do_not_show_is_noted(tmp_path: Path) ->
     np.testing.assert_array_equal(vol.hu, stored.astype(np.int32) - 1024)
     np.testing.assert_allclose(vol.ct_T_ijk, GEOM.ct_T_ijk(), atol=1e-9)
     assert any("GantryDetectorTilt says 7.5 degrees" in n for n in vol.info.notes)
+
+
+def test_a_malformed_gantry_tilt_tag_is_noted_and_ignored(tmp_path: Path) -> None:
+    def tag(k: int, ds: pydicom.Dataset) -> None:
+        ds.GantryDetectorTilt = [1.5, 2.5]  # two values where one belongs
+
+    _series(tmp_path, tweak=tag)
+    vol = load_ct(tmp_path)
+    assert any("GantryDetectorTilt is not one number" in n for n in vol.info.notes)
 
 
 def test_undecodable_compressed_transfer_syntax_refused(tmp_path: Path) -> None:
