@@ -329,10 +329,14 @@ def target_points(tree: AirwayTree) -> dict[str, list[float]]:
     :data:`TARGET_AIRWAYS` that ``tree`` names, the paper's six."""
     targets = {}
     for name in TARGET_AIRWAYS:
-        try:
-            targets[name] = [float(v) for v in tree.by_name(name).points[-1]]
-        except (KeyError, ValueError):
-            continue
+        # the main carina ends the distal trachea where a tracheal bronchus branches above it
+        names = ("Distal trachea", name) if name == "Trachea" else (name,)
+        for n in names:
+            try:
+                targets[name] = [float(v) for v in tree.by_name(n).points[-1]]
+                break
+            except (KeyError, ValueError):
+                continue
     return targets
 
 

@@ -150,9 +150,12 @@ def name_branches(tree: AirwayTree) -> NamingResult:
             # lobe's (after a right upper lobectomy, or with a tracheal bronchus)
             for k in [k for k, v in names.items() if v in ("RUL", "BronInt")]:
                 del names[k]
-            notes.append("the right main bronchus's upper branch does not rise (a right upper "
-                         "lobectomy, or a tracheal bronchus?): RUL, BronInt and the right "
-                         "lobes below them are not named; check the airway in the 3D view")
+            why = ("the upper lobe on the tracheal bronchus, or a right upper lobectomy"
+                   if "Tracheal bronchus" in names.values()
+                   else "a right upper lobectomy, or a tracheal bronchus?")
+            notes.append(f"the right main bronchus's upper branch does not rise ({why}): RUL, "
+                         "BronInt and the right lobes below them are not named, nor the RMB's "
+                         "bifurcation a landmark; check the airway in the 3D view")
         if "BronInt" in names.values():
             bi = next(k for k, v in names.items() if v == "BronInt")
             kids = two_largest(bi)
@@ -166,8 +169,10 @@ def name_branches(tree: AirwayTree) -> NamingResult:
                 names[min(kids, key=lambda c: _centroid(tree, c)[2])] = "Lingula"
     named = AirwayTree(tuple(replace(b, name=names.get(b.id)) for b in tree.branches))
     by_name = named.names
+    # the RMB's end is the RUL / BronInt carina only when its upper branch is the RUL
     wanted = [(key, text, carina_name if name == "Trachea" else name)
-              for key, text, name in _LANDMARKS]
+              for key, text, name in _LANDMARKS
+              if not (name == "RMB" and "RUL" not in by_name)]
     landmarks = tuple(
         Landmark(key, text, by_name[name], tuple(float(v) for v in named[by_name[name]].points[-1]))
         for key, text, name in wanted if name in by_name and named[by_name[name]].child_ids

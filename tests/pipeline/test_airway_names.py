@@ -29,6 +29,8 @@ def test_a_right_main_bronchus_without_a_rising_branch_names_no_upper_lobe():
     assert {"Trachea", "RMB", "LMB", "LUL", "LLL"} <= names
     assert not names & {"RUL", "BronInt", "RML", "RLL"}  # rather unnamed than misnamed
     assert any("lobectomy" in n for n in named.notes)
+    # the RMB's end is the middle and lower lobes' carina: not the RUL / BronInt landmark
+    assert {lm.key for lm in named.landmarks} == {"carina", "lmb_bifurcation"}
 
 
 # a tracheal bronchus: the trachea's first branching, 30 mm above the main carina, is a
@@ -58,6 +60,9 @@ def test_a_tracheal_bronchus_moves_the_carina_to_the_distal_trachea():
                    11: "RML", 12: "RLL"}
     carina = next(lm for lm in named.landmarks if lm.key == "carina")
     assert carina.branch_id == 1 and carina.point_ct == (0.0, 0.0, -100.0)
+    from app.survey import target_points
+
+    assert target_points(named.tree)["Trachea"] == [0.0, 0.0, -100.0]  # the main carina
     assert any("tracheal bronchus (right)" in n and "30 mm above" in n for n in named.notes)
 
 
@@ -89,3 +94,27 @@ def test_a_small_left_lung_is_not_taken_for_a_tracheal_bronchus():
     assert got == {0: "Trachea", 1: "RMB", 2: "LMB", 3: "RUL", 4: "BronInt", 5: "RML",
                    6: "RLL"}
     assert next(lm for lm in named.landmarks if lm.key == "carina").branch_id == 0
+
+
+def test_a_whole_upper_lobe_on_a_tracheal_bronchus_names_no_rul_and_no_rmb_landmark():
+    # the tracheal bronchus carries the right upper lobe (bronchus suis); the RMB then divides
+    # into the middle and lower lobes only, both going down
+    layout = {
+        0: ("", None, (0, 0, 0), (0, 0, -80)),
+        1: ("", 0, (0, 0, -80), (0, 0, -100)),
+        2: ("", 0, (0, 0, -80), (-18, 0, -72)),
+        3: ("", 1, (0, 0, -100), (-15, 0, -115)),
+        4: ("", 1, (0, 0, -100), (25, 0, -130)),
+        5: ("", 2, (-18, 0, -72), (-28, 0, -62)),
+        6: ("", 2, (-18, 0, -72), (-26, 5, -80)),
+        7: ("", 3, (-15, 0, -115), (-25, -10, -130)),
+        8: ("", 3, (-15, 0, -115), (-20, 0, -150)),
+        9: ("", 4, (25, 0, -130), (40, 0, -115)),
+        10: ("", 4, (25, 0, -130), (30, 0, -160)),
+    }
+    named = name_branches(small_tree(layout))
+    got = {b.id: b.name for b in named.tree.branches}
+    assert got[1] == "Distal trachea" and got[2] == "Tracheal bronchus" and got[3] == "RMB"
+    assert not set(got.values()) & {"RUL", "BronInt", "RML", "RLL"}
+    assert {lm.key for lm in named.landmarks} == {"carina", "lmb_bifurcation"}
+    assert any("upper lobe on the tracheal bronchus" in n for n in named.notes)
