@@ -129,6 +129,20 @@ def process_start_ticks(pid: int) -> int | None:
         return None
 
 
+def pid_namespace() -> int | None:
+    """This process's pid namespace (Linux: the inode of ``/proc/self/ns/pid``), or None when
+    it cannot be told, or when ``/proc`` shows another namespace's processes (a container
+    without its own ``/proc``): process ids, and their start times, mean something only
+    within one namespace."""
+    try:
+        if int(Path("/proc/self/stat").read_text(encoding="ascii", errors="replace")
+               .split()[0]) != os.getpid():
+            return None
+        return os.stat("/proc/self/ns/pid").st_ino
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 _TEMPORARY = re.compile(r"^\..+\.(\d+)-[^.]+\.(tmp|partial)$")
 
 

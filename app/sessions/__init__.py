@@ -12,11 +12,12 @@ timestamp. Empty CSV fields mean "none" (NaN).
     ``case_id``, ``plan_id``, ``software_version``, ``extra``, ``summary`` (``outcome``,
     ``target_error_mm``, ``rms_mm``, ``completion_time_s``, ``landmarks_reached``...),
     ``flush_interval_s``, ``units``, ``clock``, ``counts``, ``writer`` (``host``, ``pid``,
-    ``boot_id``, ``started`` of the recording process) and ``write_error`` (null, or the first error
-    writing the session: records may be missing). Written atomically at start and end. A
-    reader reports ``recording`` as ``interrupted`` when ``writer`` is a process of its own
-    host that has ended, or whose pid a later process has (the folder is not changed);
-    folders without ``writer`` (older ones, or another host's) read as written.
+    ``boot_id``, ``pid_ns``, ``started`` of the recording process) and ``write_error``
+    (null, or the first error writing the session: records may be missing). Written
+    atomically at start and end. A reader reports ``recording`` as ``interrupted`` when
+    ``writer`` is a process of its own host and pid namespace that has ended, or whose pid a
+    later process has (the folder is not changed); folders without ``writer`` (older ones,
+    or another host's or namespace's) read as written.
 ``em.csv``
     ``t,x,y,z,qw,qx,qy,qz,quality,valid,status``: the trajectory CSV of DESIGN.md (``em_T_tip``,
     position in ``em``, quaternion w-first) plus ``valid`` (0/1) and the tracker status; pose

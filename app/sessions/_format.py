@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.pipeline.atomic import process_start_ticks
+from app.pipeline.atomic import pid_namespace, process_start_ticks
 
 __all__ = [
     "EM_HEADER",
@@ -82,10 +82,12 @@ def _boot_id() -> str | None:
 
 
 def writer_identity() -> dict:
-    """Who writes a session: ``{"host", "pid", "boot_id", "started"}`` of this process
-    (``session.json``; ``started``: its start in clock ticks since boot, or None)."""
+    """Who writes a session: ``{"host", "pid", "boot_id", "pid_ns", "started"}`` of this
+    process (``session.json``; ``pid_ns``: its pid namespace, ``started``: its start in clock
+    ticks since boot; None where they cannot be told)."""
+    ns = pid_namespace()
     return {"host": socket.gethostname(), "pid": os.getpid(), "boot_id": _boot_id(),
-            "started": process_start_ticks(os.getpid())}
+            "pid_ns": ns, "started": process_start_ticks(os.getpid()) if ns else None}
 
 
 def segment_name(segment: int) -> str:

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.devices.base import CameraFrame, RobotCommand, RobotState, TrackerSample
-from app.pipeline.atomic import process_runs, process_start_ticks
+from app.pipeline.atomic import pid_namespace, process_runs, process_start_ticks
 from app.pipeline.transforms import quaternion_to_matrix
 from app.sessions import _format as F
 from app.sessions._format import Event, PredictionRecord, SessionError, Status
@@ -253,9 +253,9 @@ def session_status(meta: dict) -> str:
 
 
 def _writer_is_gone(writer: object) -> bool:
-    """True if ``writer`` (``{"host", "pid", "boot_id", "started"}``) names a process of this
-    host that has ended (or whose process id another process now has); False when it runs,
-    is elsewhere, or cannot be told."""
+    """True if ``writer`` (``{"host", "pid", "boot_id", "pid_ns", "started"}``) names a process
+    of this host that has ended (or whose process id another process now has); False when it
+    runs, is elsewhere (another host, or another pid namespace), or cannot be told."""
     me = F.writer_identity()
     if not isinstance(writer, dict) or writer.get("host") != me["host"]:
         return False
@@ -265,6 +265,10 @@ def _writer_is_gone(writer: object) -> bool:
     boot = writer.get("boot_id")
     if isinstance(boot, str) and boot and me["boot_id"] not in (None, boot):
         return True  # the machine restarted since: that process is gone, whatever its pid
+    if "pid_ns" in writer:  # written in another pid namespace (a container): cannot tell
+        ns, mine = writer["pid_ns"], pid_namespace()
+        if isinstance(ns, bool) or not isinstance(ns, int) or mine is None or ns != mine:
+            return False
     if not process_runs(pid):
         return True
     started, now = writer.get("started"), process_start_ticks(pid)

@@ -159,6 +159,8 @@ def _dead_pid() -> int:
     ("rebooted", Status.INTERRUPTED),  # same host, another boot: whatever runs with that pid
     ("pid reused", Status.INTERRUPTED),  # its pid runs, but started at another time
     ("no start time", Status.RECORDING),  # a writer of before the start times: pid alone
+    ("other namespace", Status.RECORDING),  # a container's pids mean nothing here
+    ("old writer, dead", Status.INTERRUPTED),  # no namespace or start time recorded: pid alone
 ])
 def test_recording_status_of_a_dead_writer_on_this_host_is_interrupted(
         session: Path, writer: str | None, want: str) -> None:
@@ -172,12 +174,17 @@ def test_recording_status_of_a_dead_writer_on_this_host_is_interrupted(
         pytest.skip("this system has no boot id")
     if writer == "pid reused" and me["started"] is None:
         pytest.skip("this system does not tell when a process started")
+    if writer == "other namespace" and me["pid_ns"] is None:
+        pytest.skip("this system does not tell its pid namespace")
     no_start = {k: v for k, v in me.items() if k != "started"}
+    old = {k: me[k] for k in ("host", "pid", "boot_id")}
     meta["writer"] = {"dead": dict(me, pid=_dead_pid()), "alive": me,
                       "elsewhere": dict(me, host=me["host"] + "-other", pid=_dead_pid()),
                       "rebooted": dict(me, boot_id="another-boot"),
                       "pid reused": dict(me, started=(me["started"] or 0) - 1),
-                      "no start time": no_start, None: None}[writer]
+                      "no start time": no_start,
+                      "other namespace": dict(me, pid=_dead_pid(), pid_ns=(me["pid_ns"] or 0) + 1),
+                      "old writer, dead": dict(old, pid=_dead_pid()), None: None}[writer]
     if writer is None:
         del meta["writer"]
     meta_path.write_text(json.dumps(meta))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from app.devices.base import CameraFrame
-from app.pipeline.atomic import process_start_ticks
+from app.pipeline.atomic import pid_namespace, process_start_ticks
 from app.sessions import (
     SessionError,
     SessionMeta,
@@ -375,6 +375,7 @@ def test_session_json_names_its_writer(tmp_path: Path) -> None:
     assert writer["host"] == socket.gethostname() and writer["pid"] == os.getpid()
     assert writer["boot_id"] is None or isinstance(writer["boot_id"], str)
     assert writer["started"] is None or writer["started"] == process_start_ticks(os.getpid())
+    assert writer["pid_ns"] is None or writer["pid_ns"] == pid_namespace()
     assert load_session(tmp_path / "s").status == Status.RECORDING  # its writer runs
     rec.close()
     assert json.loads((tmp_path / "s" / "session.json").read_text())["write_error"] is None
