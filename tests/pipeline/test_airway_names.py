@@ -99,19 +99,9 @@ def test_a_small_left_lung_is_not_taken_for_a_tracheal_bronchus():
 def test_a_whole_upper_lobe_on_a_tracheal_bronchus_names_no_rul_and_no_rmb_landmark():
     # the tracheal bronchus carries the right upper lobe (bronchus suis); the RMB then divides
     # into the middle and lower lobes only, both going down
-    layout = {
-        0: ("", None, (0, 0, 0), (0, 0, -80)),
-        1: ("", 0, (0, 0, -80), (0, 0, -100)),
-        2: ("", 0, (0, 0, -80), (-18, 0, -72)),
-        3: ("", 1, (0, 0, -100), (-15, 0, -115)),
-        4: ("", 1, (0, 0, -100), (25, 0, -130)),
-        5: ("", 2, (-18, 0, -72), (-28, 0, -62)),
-        6: ("", 2, (-18, 0, -72), (-26, 5, -80)),
-        7: ("", 3, (-15, 0, -115), (-25, -10, -130)),
-        8: ("", 3, (-15, 0, -115), (-20, 0, -150)),
-        9: ("", 4, (25, 0, -130), (40, 0, -115)),
-        10: ("", 4, (25, 0, -130), (30, 0, -160)),
-    }
+    layout = {k: v for k, v in _TRACHEAL_BRONCHUS.items() if k <= 10}
+    layout[7] = ("", 3, (-15, 0, -115), (-25, -10, -130))  # the RMB's upper branch goes down
+    layout[8] = ("", 3, (-15, 0, -115), (-20, 0, -150))  # (and ends: no BronInt division)
     named = name_branches(small_tree(layout))
     got = {b.id: b.name for b in named.tree.branches}
     assert got[1] == "Distal trachea" and got[2] == "Tracheal bronchus" and got[3] == "RMB"
