@@ -71,7 +71,7 @@ def main() -> None:
                 see("you have control")
                 mark("control")
                 press("Load the demo phantom")
-                see("loaded dicom")
+                see("loaded the CT (case")
                 mark("CT loaded")
                 press("Plan")
                 see("branches (generations")
