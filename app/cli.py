@@ -203,10 +203,17 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     if args.format != "igtl" and args.out is None:
         raise ValueError(f"--out is required for --format {args.format}")
-    if args.format == "slicer-ras" and args.em_input is None:
+    if args.format == "slicer-ras" and args.em_input not in ("igtl", "file"):
         raise ValueError("--format slicer-ras needs --em-input: 'igtl' when the EM tool reaches "
                          "Slicer over OpenIGTLink (PLUS), 'file' when EM data are loaded from "
                          "LPS files")
+    if args.format == "igtl" and args.em_input is None:  # no default: a wrong frame misplaces
+        raise ValueError("--format igtl needs --em-input: 'lps' for a receiver working in the "
+                         "CT's DICOM frame (ct_T_em as it is), 'igtl' or 'file' for 3D Slicer "
+                         "(it reads the matrix as RAS) with the EM tool streamed over "
+                         "OpenIGTLink or loaded from LPS files")
+    if args.em_input == "lps" and args.format != "igtl":
+        raise ValueError("--em-input lps is for --format igtl only")
     result = export.read_registration_result(args.result)
     if result.metadata.confidence == "low" and not args.allow_low_confidence:
         raise ValueError(f"{args.result} holds a low-confidence registration (its 'reasons' "
@@ -252,7 +259,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         from app.devices.base import DeviceError
         from app.devices.igtl import push_transform
 
-        matrix = ct_T_em if args.em_input is None else export.slicer_to_parent_ras(
+        matrix = ct_T_em if args.em_input == "lps" else export.slicer_to_parent_ras(
             ct_T_em, em_input=args.em_input)
         try:
             push_transform(matrix, args.host, args.port, args.device_name,
@@ -260,7 +267,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         except DeviceError as e:
             print(f"spreg export: error: {e}", file=sys.stderr)
             return 2
-        what = "ct_T_em (LPS)" if args.em_input is None else "Slicer RAS 'to parent' matrix"
+        what = "ct_T_em (LPS)" if args.em_input == "lps" else "Slicer RAS 'to parent' matrix"
         print(f"sent {what} as TRANSFORM {args.device_name!r} to {args.host}:{args.port}")
     return 0
 
@@ -731,10 +738,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ct", type=Path, metavar="CT_PATH",
                    help="the registered CT: its UIDs go into the export (dicom-reg needs it)")
     p.add_argument("--series-uid", help="SeriesInstanceUID to load when CT_PATH has several")
-    p.add_argument("--em-input", choices=("igtl", "file"),
-                   help="for a Slicer receiver (slicer-ras, igtl): how the EM data reach "
-                        "Slicer, streamed over OpenIGTLink (igtl) or loaded from LPS files "
-                        "(file); igtl without it sends ct_T_em as it is")
+    p.add_argument("--em-input", choices=("lps", "igtl", "file"),
+                   help="how the receiver reads the matrix (needed by slicer-ras and igtl): "
+                        "3D Slicer with the EM data streamed over OpenIGTLink (igtl) or "
+                        "loaded from LPS files (file); or, for igtl only, a receiver in the "
+                        "CT's DICOM frame (lps: ct_T_em as it is)")
     p.add_argument("--host", default="127.0.0.1", help="OpenIGTLink server (igtl)")
     p.add_argument("--port", type=int, default=18944, help="OpenIGTLink port (default 18944)")
     p.add_argument("--device-name", default="EMToCT",

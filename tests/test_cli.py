@@ -156,7 +156,8 @@ def test_export_igtl(tmp_path, capsys):
         assert got is not None
         return got.matrix
 
-    np.testing.assert_allclose(push_and_receive(), ct_T_em, atol=1e-4)  # float32 on the wire
+    np.testing.assert_allclose(push_and_receive("--em-input", "lps"), ct_T_em,
+                               atol=1e-4)  # float32 on the wire
     np.testing.assert_allclose(push_and_receive("--em-input", "igtl"),
                                slicer_to_parent_ras(ct_T_em, em_input="igtl"), atol=1e-4)
     assert "Slicer RAS" in capsys.readouterr().out
@@ -164,8 +165,14 @@ def test_export_igtl(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         closed = str(s.getsockname()[1])
     assert main(["export", str(result), "--format", "igtl", "--port", closed,
-                 "--timeout", "1"]) == 2
+                 "--em-input", "lps", "--timeout", "1"]) == 2
     assert "cannot connect" in capsys.readouterr().err
+    # no receiver frame: refused before anything is sent
+    assert main(["export", str(result), "--format", "igtl", "--port", closed]) == 2
+    assert "--format igtl needs --em-input" in capsys.readouterr().err
+    assert main(["export", str(result), "--format", "tfm", "--out", str(tmp_path / "t.tfm"),
+                 "--em-input", "lps"]) == 2
+    assert "--em-input lps is for --format igtl only" in capsys.readouterr().err
 
 
 def test_export_help(capsys):
