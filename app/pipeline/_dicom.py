@@ -8,7 +8,10 @@ Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the fi
   CT Image Storage first, then ORIGINAL/PRIMARY before DERIVED/SECONDARY (ImageType), then
   the most slices; a series of only LOCALIZER, MIP or MINIP images is never taken by default
   (only when ``series_uid`` names it). A note in :attr:`SeriesInfo.notes` says which one
-  among how many. Only CT Image Storage (single-frame) is supported.
+  among how many. CT Image Storage (single-frame) and Enhanced CT Image Storage are
+  supported: an Enhanced CT instance's frames are read as its slices, each with the position,
+  orientation, pixel spacing and rescale of its functional groups
+  (:mod:`app.pipeline._dicom_enhanced`), and every rule below applies to them.
 * Within the chosen series, LOCALIZER images and images of other SOP classes (a dose report
   saved as Secondary Capture) are dropped with a note. The remaining slices must share
   FrameOfReferenceUID and PatientID, else the series is refused as mixed content.
@@ -58,6 +61,7 @@ from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder
 from pydicom.uid import UID
 
+from app.pipeline._dicom_enhanced import ENHANCED_CT_IMAGE_STORAGE, FrameHeader, frame_headers
 from app.pipeline._dicom_scan import (
     CT_IMAGE_STORAGE,
     DicomHeader,
@@ -255,7 +259,17 @@ def _choose_series(
         uid = series_uid
     else:
         uid, notes = _default_series(folder, groups)
-    members, dropped = _split_series(groups[uid])
+    members, enhanced = [], 0
+    for h in groups[uid]:  # an Enhanced CT instance holds its slices as frames
+        if _sop_class(h) == ENHANCED_CT_IMAGE_STORAGE:
+            members.extend(frame_headers(h))
+            enhanced += 1
+        else:
+            members.append(h)
+    if enhanced:
+        notes.append(f"Enhanced CT: the {len(members)} frames of {enhanced} multi-frame "
+                     "instance(s) read as slices")
+    members, dropped = _split_series(members)
     ds = members[0].ds
     modality = _text(ds.get("Modality"))
     if modality != "CT":
@@ -279,8 +293,8 @@ def _choose_series(
             name = UID(cls).name
             raise CTLoadError(
                 h.path,
-                f"unsupported SOP class {name} ({cls}, {frames} frames); only "
-                "single-frame CT Image Storage is supported",
+                f"unsupported SOP class {name} ({cls}, {frames} frames); only CT Image "
+                "Storage (single-frame) and Enhanced CT Image Storage are supported",
             )
     for keyword in ("FrameOfReferenceUID", "PatientID"):
         _check_same(folder, uid, members, keyword)
@@ -566,9 +580,26 @@ def _rescale(path: Path, ds: pydicom.Dataset) -> tuple[float, float]:
     return slope, intercept
 
 
-def _decode(h: DicomHeader) -> tuple[pydicom.Dataset, NDArray]:
+def _decode(h: DicomHeader, frames: dict[Path, NDArray | Exception] | None = None
+            ) -> tuple[pydicom.Dataset, NDArray]:
     """Read and decode one slice; a pydicom warning about the pixel data length, padding or an
-    RLE segment raises :class:`ValueError` (the slice is corrupt)."""
+    RLE segment raises :class:`ValueError` (the slice is corrupt). A frame of an Enhanced CT
+    instance comes with its own header; its file is decoded once, into ``frames``."""
+    if isinstance(h, FrameHeader):
+        frames = {} if frames is None else frames
+        if h.source not in frames:
+            try:
+                _, stack = _decode(DicomHeader(h.source, h.ds, h.has_magic))
+            except Exception as exc:  # every frame of the file fails alike: decoded once
+                frames[h.source] = exc
+                raise
+            frames[h.source] = stack if stack.ndim == 3 else stack[None]
+        got = frames[h.source]
+        if isinstance(got, Exception):
+            raise got
+        if h.frame >= len(got):
+            raise ValueError(f"{len(got)} frames decoded, frame {h.frame + 1} missing")
+        return h.ds, got[h.frame]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         ds = pydicom.dcmread(h.path, force=not h.has_magic)
@@ -587,9 +618,10 @@ def _read_hu(folder: Path, order: list[DicomHeader]) -> NDArray:
     stack_i16 = np.empty((len(order), rows, cols), dtype=np.int16)
     stack_f32: NDArray[np.float32] | None = None
     corrupt: list[tuple[Path, str]] = []
+    frames: dict[Path, NDArray | Exception] = {}  # Enhanced CT files, decoded once
     for k, h in enumerate(order):
         try:
-            ds, px = _decode(h)
+            ds, px = _decode(h, frames)
         except Exception as exc:  # decoders raise many types
             ts = transfer_syntax(h.ds)
             compressed = ts is not None and ts.is_transfer_syntax and ts.is_compressed
@@ -687,7 +719,7 @@ def load_dicom_series(
         source_format=source_format,
         series_instance_uid=uid,
         slice_thickness_mm=_float_or_nan(ds.get("SliceThickness")),
-        n_files=len(order),
+        n_files=len({h.source if isinstance(h, FrameHeader) else h.path for h in order}),
         notes=tuple(notes),
         **{field: _text(ds.get(keyword)) for field, keyword in _INFO_TEXT.items()},
     )

@@ -18,6 +18,7 @@ from pydicom.dataset import Dataset, FileDataset, FileMetaDataset
 from pydicom.encaps import encapsulate
 from pydicom.uid import (
     CTImageStorage,
+    EnhancedCTImageStorage,
     ExplicitVRLittleEndian,
     JPEG2000Lossless,
     generate_uid,
@@ -29,6 +30,7 @@ __all__ = [
     "SeriesUids",
     "oblique_iop",
     "random_stored",
+    "write_enhanced",
     "write_series",
 ]
 
@@ -222,3 +224,50 @@ def random_series(folder: Path, geom: SeriesGeometry | None = None, seed: int = 
     geom = geom or SeriesGeometry()
     stored = random_stored(geom.shape, seed=seed)
     return stored, write_series(folder, stored, geom, seed=seed, **kw)
+
+
+def write_enhanced(path: Path, stored: NDArray, geom: SeriesGeometry, *,
+                   order: Sequence[int] | None = None,
+                   rescale: tuple[float, float] = (1.0, -1024.0), uids: SeriesUids | None = None,
+                   tweak: Callable[[FileDataset], None] | None = None) -> Path:
+    """One Enhanced CT Image Storage file holding ``stored`` (I, J, K) as K frames (in
+    ``order``, a permutation of the slices; default as they lie): orientation, pixel measures
+    and rescale in the shared functional groups, each frame's position in its own."""
+    uids = uids or SeriesUids()
+    order = list(range(stored.shape[2])) if order is None else list(order)
+    ref = _slice_dataset(stored[:, :, 0].T, geom.origin, geom, uids, 1, "CT", "enhanced",
+                         rescale)
+    ds = ref
+    ds.file_meta.MediaStorageSOPClassUID = EnhancedCTImageStorage
+    ds.SOPClassUID = EnhancedCTImageStorage
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL", "NONE"]
+    for kw in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing",
+               "SliceThickness", "RescaleSlope", "RescaleIntercept"):
+        delattr(ds, kw)
+    ds.NumberOfFrames = len(order)
+    shared = Dataset()
+    shared.PlaneOrientationSequence = [Dataset()]
+    shared.PlaneOrientationSequence[0].ImageOrientationPatient = [float(v) for v in geom.iop]
+    shared.PixelMeasuresSequence = [Dataset()]
+    shared.PixelMeasuresSequence[0].PixelSpacing = [float(v) for v in geom.pixel_spacing]
+    shared.PixelMeasuresSequence[0].SliceThickness = geom.slice_step
+    shared.PixelValueTransformationSequence = [Dataset()]
+    shared.PixelValueTransformationSequence[0].RescaleSlope = rescale[0]
+    shared.PixelValueTransformationSequence[0].RescaleIntercept = rescale[1]
+    shared.PixelValueTransformationSequence[0].RescaleType = "HU"
+    ds.SharedFunctionalGroupsSequence = [shared]
+    positions = geom.positions()
+    per = []
+    for k in order:
+        item = Dataset()
+        item.PlanePositionSequence = [Dataset()]
+        item.PlanePositionSequence[0].ImagePositionPatient = [float(v) for v in positions[k]]
+        per.append(item)
+    ds.PerFrameFunctionalGroupsSequence = per
+    frames = np.stack([stored[:, :, k].T for k in order])  # (frames, rows, columns)
+    ds.PixelData = np.ascontiguousarray(frames).tobytes()
+    if tweak is not None:
+        tweak(ds)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ds.save_as(path, enforce_file_format=True)
+    return path

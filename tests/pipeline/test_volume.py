@@ -27,6 +27,7 @@ from tests.pipeline.dicom_factory import (
     make_bogus_jpeg2000,
     oblique_iop,
     random_stored,
+    write_enhanced,
     write_series,
 )
 from tests.pipeline.dicom_factory import random_series as _series
@@ -425,12 +426,44 @@ def test_duplicate_positions_refused_naming_both(tmp_path: Path) -> None:
     assert set(err.value.files) == {str(paths[5]), str(paths[6])}
 
 
-def test_enhanced_ct_refused(tmp_path: Path) -> None:
-    def enhanced(k: int, ds: pydicom.Dataset) -> None:
-        ds.SOPClassUID = pydicom.uid.EnhancedCTImageStorage
+def test_an_enhanced_ct_loads_like_its_single_frame_series(tmp_path: Path) -> None:
+    """The same stack as one multi-frame file (frames out of order) and as single-frame
+    slices: the same HU, bit for bit, and the same grid."""
+    stored, _ = _series(tmp_path / "slices")
+    order = np.random.default_rng(3).permutation(GEOM.shape[2])
+    write_enhanced(tmp_path / "enhanced" / "ct.dcm", stored, GEOM, order=order)
+    a, b = load_ct(tmp_path / "slices"), load_ct(tmp_path / "enhanced")
+    np.testing.assert_array_equal(b.hu, a.hu)
+    assert b.hu.dtype == a.hu.dtype == np.int16
+    np.testing.assert_allclose(b.ct_T_ijk, a.ct_T_ijk, atol=1e-9)
+    assert any("Enhanced CT: the 8 frames of 1 multi-frame" in n for n in b.info.notes)
+    assert b.info.n_files == 1 and a.info.n_files == GEOM.shape[2]
 
-    _series(tmp_path, tweak=enhanced)
-    with pytest.raises(CTLoadError, match="unsupported SOP class Enhanced CT Image Storage"):
+
+def test_an_enhanced_ct_without_per_frame_positions_is_refused(tmp_path: Path) -> None:
+    def drop_one(ds: pydicom.Dataset) -> None:
+        del ds.PerFrameFunctionalGroupsSequence[-1]
+
+    write_enhanced(tmp_path / "ct.dcm", random_stored(GEOM.shape), GEOM, tweak=drop_one)
+    with pytest.raises(CTLoadError, match="8 frames but 7 per-frame functional groups"):
+        load_ct(tmp_path)
+
+
+def test_an_enhanced_ct_frame_without_a_position_is_named(tmp_path: Path) -> None:
+    def no_position(ds: pydicom.Dataset) -> None:
+        del ds.PerFrameFunctionalGroupsSequence[4].PlanePositionSequence
+
+    write_enhanced(tmp_path / "ct.dcm", random_stored(GEOM.shape), GEOM, tweak=no_position)
+    with pytest.raises(CTLoadError, match=r"ct.dcm\[frame 5\].*ImagePositionPatient"):
+        load_ct(tmp_path)
+
+
+def test_enhanced_ct_frames_keep_the_series_rules(tmp_path: Path) -> None:
+    """A missing frame is a gap, as a missing slice is."""
+    order = [k for k in range(GEOM.shape[2]) if k != 4]
+    write_enhanced(tmp_path / "ct.dcm", random_stored(GEOM.shape), GEOM, order=order)
+    with pytest.raises(CTLoadError, match=r"missing slices: a gap of 5\.000 mm between "
+                                          r"ct.dcm\[frame \d\] and ct.dcm\[frame \d\]"):
         load_ct(tmp_path)
 
 
