@@ -138,16 +138,17 @@ def list_series(folder: str | os.PathLike) -> list[SeriesChoice]:
     p = Path(folder)
     if not p.is_dir():
         return []
+    from app.pipeline._dicom_enhanced import slice_count
     from app.pipeline._dicom_scan import scan_headers
 
     headers, _ = scan_headers(p)
     groups: dict[str, list] = {}
     for h in headers:
         if "Rows" in h.ds and "SeriesInstanceUID" in h.ds:
-            groups.setdefault(str(h.ds.SeriesInstanceUID), []).append(h.ds)
-    out = [SeriesChoice(uid, str(ds[0].get("Modality", "")),
-                        str(ds[0].get("SeriesDescription", "")), len(ds))
-           for uid, ds in groups.items()]
+            groups.setdefault(str(h.ds.SeriesInstanceUID), []).append(h)
+    out = [SeriesChoice(uid, str(hs[0].ds.get("Modality", "")),
+                        str(hs[0].ds.get("SeriesDescription", "")), slice_count(hs))
+           for uid, hs in groups.items()]
     return sorted(out, key=lambda s: (s.modality != "CT", -s.n_slices, s.series_uid))
 
 

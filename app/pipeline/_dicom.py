@@ -5,9 +5,10 @@ Rules (each refusal is a :class:`~app.pipeline.volume.CTLoadError` naming the fi
 * The folder is scanned by :func:`app.pipeline._dicom_scan.scan_headers` (recursive; non-DICOM
   and DICOMDIR files are ignored, corrupt or truncated files are all listed in one refusal).
 * Files are grouped by SeriesInstanceUID. By default a CT series (Modality ``CT``) is taken:
-  CT Image Storage first, then ORIGINAL/PRIMARY before DERIVED/SECONDARY (ImageType), then
-  the most slices; a series of only LOCALIZER, MIP or MINIP images is never taken by default
-  (only when ``series_uid`` names it). A note in :attr:`SeriesInfo.notes` says which one
+  CT Image Storage or Enhanced CT first, then ORIGINAL/PRIMARY before DERIVED/SECONDARY
+  (ImageType), then the most slices (an Enhanced CT instance counts its frames); a series of
+  only LOCALIZER, MIP or MINIP images is never taken by default (only when ``series_uid``
+  names it). A note in :attr:`SeriesInfo.notes` says which one
   among how many. CT Image Storage (single-frame) and Enhanced CT Image Storage are
   supported: an Enhanced CT instance's frames are read as its slices, each with the position,
   orientation, pixel spacing and rescale of its functional groups
@@ -52,6 +53,7 @@ import math
 import os
 import re
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +63,7 @@ from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder
 from pydicom.uid import UID
 
-from app.pipeline._dicom_enhanced import ENHANCED_CT_IMAGE_STORAGE, FrameHeader, frame_headers
+from app.pipeline._dicom_enhanced import FrameHeader, frame_headers, is_enhanced, slice_count
 from app.pipeline._dicom_scan import (
     CT_IMAGE_STORAGE,
     DicomHeader,
@@ -169,7 +171,7 @@ def _describe(uid: str, members: list[DicomHeader]) -> str:
     kind = "\\".join(_image_type(members[0]))
     return (
         f"{uid} ({_text(ds.get('Modality'))}, '{_text(ds.get('SeriesDescription'))}', "
-        f"{kind + ', ' if kind else ''}{len(members)} slices)"
+        f"{kind + ', ' if kind else ''}{slice_count(members)} slices)"
     )
 
 
@@ -227,7 +229,8 @@ def _default_series(folder: Path, groups: dict[str, list[DicomHeader]]) -> tuple
 
     def rank(u: str) -> tuple[bool, float, int, str]:
         m = usable[u]
-        return (_sop_class(m[0]) == CT_IMAGE_STORAGE, _type_score(m), len(m), u)
+        ct_class = _sop_class(m[0]) == CT_IMAGE_STORAGE or is_enhanced(m[0])
+        return (ct_class, _type_score(m), slice_count(m), u)
 
     uid = max(usable, key=rank)
     notes = []
@@ -259,15 +262,16 @@ def _choose_series(
         uid = series_uid
     else:
         uid, notes = _default_series(folder, groups)
-    members, enhanced = [], 0
+    members, enhanced, n_frames = [], 0, 0
     for h in groups[uid]:  # an Enhanced CT instance holds its slices as frames
-        if _sop_class(h) == ENHANCED_CT_IMAGE_STORAGE:
-            members.extend(frame_headers(h))
-            enhanced += 1
+        if is_enhanced(h):
+            frames = frame_headers(h)
+            members.extend(frames)
+            enhanced, n_frames = enhanced + 1, n_frames + len(frames)
         else:
             members.append(h)
     if enhanced:
-        notes.append(f"Enhanced CT: the {len(members)} frames of {enhanced} multi-frame "
+        notes.append(f"Enhanced CT: the {n_frames} frames of {enhanced} multi-frame "
                      "instance(s) read as slices")
     members, dropped = _split_series(members)
     ds = members[0].ds
@@ -566,7 +570,8 @@ def _check_rescale_tags(order: list[DicomHeader]) -> None:
         else:
             problem = (
                 f"{keyword} is missing or empty in every slice (e.g. {named}); it is required "
-                "(Type 1) in CT Image Storage, and without it HU are unknown"
+                "(Type 1 in CT Image Storage; in Enhanced CT's Pixel Value Transformation "
+                "functional group), and without it HU are unknown"
             )
         raise CTLoadError(lacking[0].path, problem, files=tuple(str(h.path) for h in lacking))
 
@@ -596,7 +601,7 @@ def _decode(h: DicomHeader, frames: dict[Path, NDArray | Exception] | None = Non
             frames[h.source] = stack if stack.ndim == 3 else stack[None]
         got = frames[h.source]
         if isinstance(got, Exception):
-            raise got
+            raise ValueError(exc_text(got))
         if h.frame >= len(got):
             raise ValueError(f"{len(got)} frames decoded, frame {h.frame + 1} missing")
         return h.ds, got[h.frame]
@@ -619,10 +624,20 @@ def _read_hu(folder: Path, order: list[DicomHeader]) -> NDArray:
     stack_f32: NDArray[np.float32] | None = None
     corrupt: list[tuple[Path, str]] = []
     frames: dict[Path, NDArray | Exception] = {}  # Enhanced CT files, decoded once
+    left = Counter(h.source for h in order if isinstance(h, FrameHeader))
+    failed: set[Path] = set()
     for k, h in enumerate(order):
+        source = h.source if isinstance(h, FrameHeader) else None
+        if source is not None:
+            left[source] -= 1
+        if source in failed:
+            continue  # the file's failure is listed once
         try:
             ds, px = _decode(h, frames)
         except Exception as exc:  # decoders raise many types
+            if source is not None:
+                failed.add(source)
+                h = DicomHeader(source, h.ds, h.has_magic)  # name the file, not a frame
             ts = transfer_syntax(h.ds)
             compressed = ts is not None and ts.is_transfer_syntax and ts.is_compressed
             if compressed and not _decoder_available(ts):
@@ -633,6 +648,8 @@ def _read_hu(folder: Path, order: list[DicomHeader]) -> NDArray:
                 ) from exc
             corrupt.append((h.path, exc_text(exc)))
             continue
+        if source is not None and not left[source]:
+            frames.pop(source, None)  # its last frame: free the decoded stack
         if px.shape != (rows, cols):
             corrupt.append((h.path, f"pixel array shape {px.shape} != ({rows}, {cols})"))
             continue

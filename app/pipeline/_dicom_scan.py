@@ -33,6 +33,7 @@ from app.pipeline.volume import CTLoadError
 
 __all__ = [
     "CT_IMAGE_STORAGE",
+    "ENHANCED_CT_CLASSES",
     "DicomHeader",
     "exc_text",
     "refuse_corrupt",
@@ -42,6 +43,9 @@ __all__ = [
 ]
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
+#: Enhanced CT Image Storage and Legacy Converted Enhanced CT Image Storage: multi-frame CT
+#: with the frames' geometry in functional groups (:mod:`app.pipeline._dicom_enhanced`).
+ENHANCED_CT_CLASSES = frozenset({"1.2.840.10008.5.1.4.1.1.2.1", "1.2.840.10008.5.1.4.1.1.2.2"})
 _DICOMDIR = "1.2.840.10008.1.3.10"
 _PIXEL_TAGS = {(0x7FE0, 0x0010), (0x7FE0, 0x0008), (0x7FE0, 0x0009)}
 _LONG_VRS = {b"OB", b"OW", b"OF", b"OD", b"OL", b"OV", b"UN"}
@@ -184,7 +188,8 @@ def _probe(path: Path) -> DicomHeader | None:
             raise _Corrupt(f"TransferSyntaxUID {ts} is not a known transfer syntax")
         if "SeriesInstanceUID" not in ds:
             raise _Corrupt("no SeriesInstanceUID (truncated data set?)")
-        if "Rows" not in ds and str(ds.get("SOPClassUID", "")) == CT_IMAGE_STORAGE:
+        cls = str(ds.get("SOPClassUID", ""))
+        if "Rows" not in ds and (cls == CT_IMAGE_STORAGE or cls in ENHANCED_CT_CLASSES):
             raise _Corrupt("CT image without Rows (truncated data set?)")
         problem = _pixel_problem(fp, size, ds, ts)
     if problem:

@@ -242,8 +242,8 @@ def write_enhanced(path: Path, stored: NDArray, geom: SeriesGeometry, *,
     ds.SOPClassUID = EnhancedCTImageStorage
     ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL", "NONE"]
     for kw in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing",
-               "SliceThickness", "RescaleSlope", "RescaleIntercept"):
-        delattr(ds, kw)
+               "SliceThickness", "RescaleSlope", "RescaleIntercept", "ConvolutionKernel"):
+        delattr(ds, kw)  # in Enhanced CT these live in the functional groups
     ds.NumberOfFrames = len(order)
     shared = Dataset()
     shared.PlaneOrientationSequence = [Dataset()]
@@ -255,6 +255,8 @@ def write_enhanced(path: Path, stored: NDArray, geom: SeriesGeometry, *,
     shared.PixelValueTransformationSequence[0].RescaleSlope = rescale[0]
     shared.PixelValueTransformationSequence[0].RescaleIntercept = rescale[1]
     shared.PixelValueTransformationSequence[0].RescaleType = "HU"
+    shared.CTReconstructionSequence = [Dataset()]
+    shared.CTReconstructionSequence[0].ConvolutionKernel = ["B30f", "LUNG"]
     ds.SharedFunctionalGroupsSequence = [shared]
     positions = geom.positions()
     per = []

@@ -438,6 +438,60 @@ def test_an_enhanced_ct_loads_like_its_single_frame_series(tmp_path: Path) -> No
     np.testing.assert_allclose(b.ct_T_ijk, a.ct_T_ijk, atol=1e-9)
     assert any("Enhanced CT: the 8 frames of 1 multi-frame" in n for n in b.info.notes)
     assert b.info.n_files == 1 and a.info.n_files == GEOM.shape[2]
+    assert b.info.convolution_kernel == a.info.convolution_kernel  # from its functional group
+
+
+def test_an_enhanced_series_is_counted_by_its_frames_when_choosing(tmp_path: Path) -> None:
+    """One Enhanced CT file of 8 frames beats a 3-slice derived series beside it."""
+    write_enhanced(tmp_path / "enhanced.dcm", random_stored(GEOM.shape), GEOM)
+
+    def derived(k: int, ds: pydicom.Dataset) -> None:
+        ds.ImageType = ["DERIVED", "SECONDARY", "AXIAL"]
+
+    few = SeriesGeometry(shape=(16, 12, 3))
+    _series(tmp_path / "derived", geom=few, tweak=derived)
+    vol = load_ct(tmp_path)
+    assert vol.shape == GEOM.shape
+    assert any("chose CT series" in n and "8 slices" in n for n in vol.info.notes)
+
+
+def test_a_localizer_frame_is_dropped_like_a_localizer_slice(tmp_path: Path) -> None:
+    def last_is_localizer(ds: pydicom.Dataset) -> None:
+        for i, item in enumerate(ds.PerFrameFunctionalGroupsSequence):
+            item.CTImageFrameTypeSequence = [pydicom.Dataset()]
+            item.CTImageFrameTypeSequence[0].FrameType = (
+                ["ORIGINAL", "PRIMARY", "LOCALIZER", "NONE"] if i == 7
+                else ["ORIGINAL", "PRIMARY", "AXIAL", "NONE"])
+
+    write_enhanced(tmp_path / "ct.dcm", random_stored(GEOM.shape), GEOM,
+                   tweak=last_is_localizer)
+    vol = load_ct(tmp_path)
+    assert vol.shape == (16, 12, 7)
+    assert any("dropped 1 image" in n and "LOCALIZER" in n and "ct.dcm[frame 8]" in n
+               for n in vol.info.notes)
+
+
+def test_an_enhanced_file_that_fails_to_decode_is_listed_once(tmp_path: Path,
+                                                             monkeypatch) -> None:
+    write_enhanced(tmp_path / "ct.dcm", random_stored(GEOM.shape), GEOM)
+
+    def broken(self):
+        raise ValueError("pixel data damaged")
+
+    monkeypatch.setattr(pydicom.Dataset, "pixel_array", property(broken))
+    with pytest.raises(CTLoadError, match=r"1 corrupt or truncated DICOM file.*ct\.dcm: "
+                                          r"ValueError: pixel data damaged") as err:
+        load_ct(tmp_path)
+    assert err.value.files == (str(tmp_path / "ct.dcm"),)
+
+
+def test_an_enhanced_file_without_rows_is_refused_as_corrupt(tmp_path: Path) -> None:
+    def no_rows(ds: pydicom.Dataset) -> None:
+        del ds.Rows
+
+    write_enhanced(tmp_path / "ct.dcm", random_stored(GEOM.shape), GEOM, tweak=no_rows)
+    with pytest.raises(CTLoadError, match="CT image without Rows"):
+        load_ct(tmp_path)
 
 
 def test_an_enhanced_ct_without_per_frame_positions_is_refused(tmp_path: Path) -> None:
