@@ -406,9 +406,14 @@ def _geometry(members: list[DicomHeader], notes: list[str]
     steps = np.diff(along)
     for k in np.flatnonzero(steps < DUPLICATE_TOL_MM):
         a, b = order[k].path, order[k + 1].path
+        both = [h.source for h in (order[k], order[k + 1]) if isinstance(h, FrameHeader)]
+        hint = ("; one Enhanced CT file with two frames at one position holds several time "
+                "points or stacks, which are not supported: export one phase"
+                if len(both) == 2 and both[0] == both[1] else "")
         raise CTLoadError(
             a.parent,
-            f"duplicate slice position {along[k]:.3f} mm along the normal in {a.name} and {b.name}",
+            f"duplicate slice position {along[k]:.3f} mm along the normal in {a.name} and "
+            f"{b.name}{hint}",
             files=(str(a), str(b)),
         )
     tilt, origin, step = _check_tilt(order, pos, normal, notes)

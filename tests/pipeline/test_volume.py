@@ -485,6 +485,20 @@ def test_an_enhanced_file_that_fails_to_decode_is_listed_once(tmp_path: Path,
     assert err.value.files == (str(tmp_path / "ct.dcm"),)
 
 
+def test_an_enhanced_file_of_two_time_points_says_so(tmp_path: Path) -> None:
+    """Two phases in one file: every position twice (frames 1-4 and 5-8 of a 4-slice stack)."""
+    def second_phase(ds: pydicom.Dataset) -> None:
+        per = ds.PerFrameFunctionalGroupsSequence
+        for i in range(4, 8):  # frames 5-8 at the positions of frames 1-4
+            first = per[i - 4].PlanePositionSequence[0].ImagePositionPatient
+            per[i].PlanePositionSequence[0].ImagePositionPatient = list(first)
+
+    write_enhanced(tmp_path / "ct.dcm", random_stored((16, 12, 8)),
+                   SeriesGeometry(shape=(16, 12, 8)), tweak=second_phase)
+    with pytest.raises(CTLoadError, match="duplicate slice position.*several time points"):
+        load_ct(tmp_path)
+
+
 def test_an_enhanced_file_without_rows_is_refused_as_corrupt(tmp_path: Path) -> None:
     def no_rows(ds: pydicom.Dataset) -> None:
         del ds.Rows
