@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import sqlite3
 import threading
@@ -21,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from app.sessions._format import SESSION_JSON, SessionError
-from app.sessions.reader import read_session_json, session_status
+from app.sessions.reader import read_session_json, session_status, summary_figures
 
 __all__ = ["SCHEMA_VERSION", "SessionEntry", "SessionIndex"]
 
@@ -261,20 +260,12 @@ class SessionIndex:
             if key in meta and not isinstance(meta[key], str):
                 raise SessionError(f"{folder / SESSION_JSON}: {key} must be a string, got "
                                    f"{type(meta[key]).__name__}")
-        summary = meta.get("summary")
-        if not isinstance(summary, dict):  # an odd summary leaves its columns empty
-            summary = {}
-        rms = _num(summary.get("rms_mm"))
-        if rms is None:
-            rms = _registration_rms(folder)
+        figures = summary_figures(meta, _registration(folder))  # odd fields are left empty
         try:
             rel = os.path.relpath(folder.resolve(), self.root.resolve())
             shown = folder.resolve() if rel.startswith("..") else Path(rel)
         except ValueError:  # another drive (Windows)
             shown = folder.resolve()
-        landmarks = summary.get("landmarks_reached")
-        # a count or a list of names; anything else is not indexed
-        count = len(landmarks) if isinstance(landmarks, list) else _count(landmarks)
         status = session_status(meta) if "status" in meta else ""
         return SessionEntry(
             session_id=_text(meta.get("session_id")) or folder.name,
@@ -284,11 +275,11 @@ class SessionIndex:
             case_id=meta.get("case_id", ""),
             plan_id=_text(meta.get("plan_id")),
             status=status,
-            outcome=_text(summary.get("outcome")) or status or None,
-            target_error_mm=_num(summary.get("target_error_mm")),
-            rms_mm=rms,
-            completion_time_s=_num(summary.get("completion_time_s")),
-            landmarks_reached=count,
+            outcome=figures.outcome or status or None,
+            target_error_mm=figures.target_error_mm,
+            rms_mm=figures.rms_mm,
+            completion_time_s=figures.completion_time_s,
+            landmarks_reached=figures.landmarks_reached,
             software_version=_text(meta.get("software_version")),
             indexed=datetime.now(UTC).isoformat(),
         )
@@ -298,28 +289,6 @@ class SessionIndex:
         con.execute(f"INSERT OR REPLACE INTO sessions ({', '.join(_COLUMNS)}) "
                     f"VALUES ({', '.join('?' * len(_COLUMNS))})",
                     tuple(getattr(e, c) for c in _COLUMNS))
-
-
-def _num(x: object) -> float | None:
-    """``x`` as a finite float, or None (not a number, a bool, NaN/inf, beyond float)."""
-    if isinstance(x, bool) or not isinstance(x, int | float):
-        return None
-    try:
-        f = float(x)
-    except OverflowError:  # an int beyond any float
-        return None
-    return f if math.isfinite(f) else None
-
-
-_INT_MAX = 2 ** 63 - 1  # SQLite INTEGER
-
-
-def _count(x: object) -> int | None:
-    """``x`` as a whole count that SQLite can hold (0..2**63-1), or None."""
-    f = _num(x)
-    if f is None or f < 0 or f != int(f) or f > _INT_MAX:
-        return None
-    return x if isinstance(x, int) else int(f)
 
 
 def _text(x: object) -> str | None:
@@ -339,7 +308,8 @@ def _log_copies(session_id: str, kept: str, others: list[str]) -> None:
                    session_id, 1 + len(others), kept, ", ".join(others))
 
 
-def _registration_rms(folder: Path) -> float | None:
+def _registration(folder: Path) -> dict | None:
+    """The session's ``registration.json`` document, or None (absent or not readable)."""
     path = folder / "registration.json"
     if not path.is_file():
         return None
@@ -348,4 +318,4 @@ def _registration_rms(folder: Path) -> float | None:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         logger.warning("%s is not readable JSON; rms left empty", path)
         return None
-    return _num(reg.get("rms_mm")) if isinstance(reg, dict) else None
+    return reg if isinstance(reg, dict) else None

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import threading
 from collections.abc import Callable
@@ -31,8 +32,8 @@ from app.sessions import _format as F
 from app.sessions._format import Event, PredictionRecord, SessionError, Status
 from app.sessions._video import SegmentedVideoReader
 
-__all__ = ["EmTrack", "FrameIndex", "RobotLog", "Session", "load_session", "read_session_json",
-           "session_status"]
+__all__ = ["EmTrack", "FrameIndex", "RobotLog", "Session", "SummaryFigures", "finite_number",
+           "load_session", "read_session_json", "session_status", "summary_figures"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,6 +251,60 @@ def session_status(meta: dict) -> str:
     if status == Status.RECORDING and _writer_is_gone(meta.get("writer")):
         return Status.INTERRUPTED
     return status
+
+
+def finite_number(x: object) -> float | None:
+    """``x`` as a finite float, or None (not a number, a bool, NaN/inf, an int beyond any
+    float): how a figure hand-edited or written by an older version is read."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return None
+    try:
+        f = float(x)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+@dataclass(frozen=True)
+class SummaryFigures:
+    """The figures of a session's ``summary``, read the one way the index and the reports
+    share: each None where absent or not usable. ``landmarks_reached`` is a count (the summary
+    holds a count or the names); ``completion_time_s`` only for a survey that completed
+    (outcome ``done``); ``rms_mm`` falls back to ``registration.json``'s."""
+
+    outcome: str | None
+    landmarks_reached: int | None
+    rms_mm: float | None
+    target_error_mm: float | None
+    completion_time_s: float | None
+
+
+#: The largest count kept (SQLite's INTEGER).
+_COUNT_MAX = 2 ** 63 - 1
+
+
+def summary_figures(meta: dict, registration: dict | None = None) -> SummaryFigures:
+    """The :class:`SummaryFigures` of a ``session.json`` document ``meta`` (and of its
+    ``registration.json`` document, when there is one)."""
+    summary = meta.get("summary")
+    if not isinstance(summary, dict):  # none, or not a mapping: no figures from it
+        summary = {}
+    landmarks = summary.get("landmarks_reached")
+    if isinstance(landmarks, list):
+        count: int | None = len(landmarks)
+    else:
+        f = finite_number(landmarks)
+        count = int(f) if f is not None and 0 <= f <= _COUNT_MAX and f == int(f) else None
+    rms = finite_number(summary.get("rms_mm"))
+    if rms is None and isinstance(registration, dict):
+        rms = finite_number(registration.get("rms_mm"))
+    outcome = summary.get("outcome")
+    outcome = outcome if isinstance(outcome, str) and outcome else None
+    return SummaryFigures(
+        outcome=outcome, landmarks_reached=count, rms_mm=rms,
+        target_error_mm=finite_number(summary.get("target_error_mm")),
+        completion_time_s=(finite_number(summary.get("completion_time_s"))
+                           if outcome == "done" else None))
 
 
 def _writer_is_gone(writer: object) -> bool:

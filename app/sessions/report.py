@@ -44,7 +44,12 @@ from app.pipeline.metrics import (
     target_errors_mm,
 )
 from app.sessions._svg import Series, chart
-from app.sessions.reader import read_session_json, session_status
+from app.sessions.reader import (
+    finite_number,
+    read_session_json,
+    session_status,
+    summary_figures,
+)
 
 __all__ = ["METRICS", "Report", "SessionFigures", "build_report", "format_metric",
            "perception_label", "report_html", "session_figures", "side_by_side", "write_report"]
@@ -108,10 +113,6 @@ def _json(path: Path) -> dict | None:
     return doc if isinstance(doc, dict) else None
 
 
-def _num(x: object) -> float | None:
-    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
-        return None
-    return float(x)
 
 
 def perception_label(perception: object) -> str:
@@ -142,10 +143,11 @@ def perception_label(perception: object) -> str:
     return ", ".join(parts)
 
 
-def _target_error(summary: dict, reg: dict | None, truth: dict | None) -> float | None:
-    for v in (summary.get("target_error_mm"), (reg or {}).get("target_error_mm")):
-        if _num(v) is not None:
-            return _num(v)
+def _target_error(recorded: float | None, reg: dict | None, truth: dict | None
+                  ) -> float | None:
+    for v in (recorded, finite_number((reg or {}).get("target_error_mm"))):
+        if v is not None:
+            return v
     if reg is None or truth is None or not truth.get("targets_ct") or "ct_T_em" not in reg:
         return None
     targets = np.array(list(truth["targets_ct"].values()), dtype=np.float64)
@@ -167,18 +169,10 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
     """
     p = Path(folder)
     meta = read_session_json(p)
-    summary = meta.get("summary")
-    if not isinstance(summary, dict):  # none, or not a mapping: no figures from it
-        summary = {}
     extra = meta.get("extra") or {}
     reg = _json(p / "registration.json")
     truth = _json(p / "ground_truth.json")
-    landmarks = summary.get("landmarks_reached")
-    if isinstance(landmarks, list):
-        landmarks = len(landmarks)
-    rms = _num(summary.get("rms_mm"))
-    if rms is None and reg is not None:
-        rms = _num(reg.get("rms_mm"))
+    figures = summary_figures(meta, reg)
     residuals = None
     if reg is not None and isinstance(reg.get("quality"), dict):
         r = reg["quality"].get("residuals_mm")
@@ -202,11 +196,11 @@ def session_figures(folder: str | os.PathLike, *, reference: AirwayTree | None =
         condition=str(extra.get("model") or extra.get("perceiver") or extra.get("backend")
                       or "-"),
         seed=seed if isinstance(seed, int) else None,
-        outcome=str(summary.get("outcome") or session_status(meta) or "-"),
-        landmarks_reached=None if landmarks is None else int(landmarks),
-        completion_time_s=(_num(summary.get("completion_time_s"))  # completed surveys only
-                           if summary.get("outcome") == "done" else None), rms_mm=rms,
-        target_error_mm=_target_error(summary, reg, truth), path_error=path_err,
+        outcome=figures.outcome or session_status(meta) or "-",
+        landmarks_reached=figures.landmarks_reached,
+        completion_time_s=figures.completion_time_s, rms_mm=figures.rms_mm,
+        target_error_mm=_target_error(figures.target_error_mm, reg, truth),
+        path_error=path_err,
         path_t_s=t_s, path_error_mm=err, residuals_mm=residuals,
         perception=perception_label(extra.get("perception")))
 

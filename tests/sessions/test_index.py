@@ -21,12 +21,12 @@ def test_recorder_updates_the_index_on_start_and_close(tmp_path: Path) -> None:
     e = index.get("a")
     assert e.status == e.outcome == Status.RECORDING and e.ended is None
     assert e.folder == "a" and e.case_id == "case-1" and e.plan_id == "p"
-    rec.set_summary(outcome="reached", target_error_mm=3.5, completion_time_s=181.0,
+    rec.set_summary(outcome="done", target_error_mm=3.5, completion_time_s=181.0,
                     landmarks_reached=["RMB", "LMB"])
     rec.close()
     e = index.get("a")
     assert (e.status, e.outcome, e.target_error_mm, e.completion_time_s,
-            e.landmarks_reached) == (Status.COMPLETE, "reached", 3.5, 181.0, 2)
+            e.landmarks_reached) == (Status.COMPLETE, "done", 3.5, 181.0, 2)
     assert e.rms_mm is None and e.ended is not None
     rec.write_result("registration", {"rms_mm": 1.75})
     assert index.update(tmp_path / "a").rms_mm == 1.75  # rms falls back to registration.json
@@ -232,3 +232,20 @@ def test_index_reports_a_recording_whose_writer_died_as_interrupted(tmp_path: Pa
     e = index.get("s")
     assert e.status == e.outcome == Status.INTERRUPTED
     assert index.list(status=Status.INTERRUPTED) == [e]
+
+
+def test_the_index_and_the_report_read_a_summary_alike(tmp_path: Path) -> None:
+    """An aborted survey has no completion time, and fields no number can be read from are
+    left empty, in the Review table and in the report alike (the report used to raise)."""
+    from app.sessions.report import session_figures
+
+    index = SessionIndex(tmp_path)
+    rec = SessionRecorder(tmp_path / "a", SessionMeta("case-1"), index=index)
+    rec.set_summary(outcome="aborted", completion_time_s=300.0, target_error_mm=10 ** 400,
+                    landmarks_reached="x", rms_mm=1.5)
+    rec.close()
+    e, f = index.get("a"), session_figures(tmp_path / "a")
+    assert (e.outcome, e.completion_time_s, e.target_error_mm, e.landmarks_reached,
+            e.rms_mm) == ("aborted", None, None, None, 1.5)
+    assert (f.outcome, f.completion_time_s, f.target_error_mm, f.landmarks_reached,
+            f.rms_mm) == ("aborted", None, None, None, 1.5)

@@ -191,5 +191,6 @@ def test_recording_status_of_a_dead_writer_on_this_host_is_interrupted(
     before = meta_path.read_bytes()
     s = load_session(session)
     assert s.status == want and s.meta["status"] == Status.RECORDING
-    assert any("interrupted" in n for n in s.notes)
+    gone = "its writer (process"  # the note of a writer known to have ended
+    assert any(gone in n for n in s.notes) == (want == Status.INTERRUPTED), s.notes
     assert meta_path.read_bytes() == before  # reported, never rewritten
