@@ -416,8 +416,8 @@ def _geometry(members: list[DicomHeader], notes: list[str]
             f"{b.name}{hint}",
             files=(str(a), str(b)),
         )
-    tilt, origin, step = _check_tilt(order, pos, normal, notes)
-    _check_spacing(order, along)
+    a0, da = _check_spacing(order, along)
+    tilt, origin, step = _check_tilt(order, pos, along, normal, (a0, da), notes)
     t = np.eye(4)
     t[:3, 0] = row * ps0[1]
     t[:3, 1] = col * ps0[0]
@@ -451,9 +451,16 @@ def _tilt_tag(order: list[DicomHeader], notes: list[str]) -> float:
     return max(tags - {0.0}, key=abs, default=0.0)
 
 
-def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDArray,
+def _grid_tol(step_mm: float) -> float:
+    """How far a slice position may lie off its fitted line, mm."""
+    return max(GRID_TOL_MM, GRID_TOL_FRACTION * step_mm)
+
+
+def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64],
+                along: NDArray[np.float64], normal: NDArray, grid: tuple[float, float],
                 notes: list[str]) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
-    """The gantry tilt of the sorted positions ``pos`` (K, 3): (degrees, 0 when within
+    """The gantry tilt of the sorted positions ``pos`` (K, 3), ``along`` the normal on the
+    uniform ``grid`` (first position, step; :func:`_check_spacing`'s): (degrees, 0 when within
     MAX_TILT_DEG of the normal; the least-squares line's first position and step).
 
     The positions' part within the slice plane must follow their distance along the normal on
@@ -462,15 +469,13 @@ def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDAr
     :func:`_check_spacing`'s. Refuses a tilt beyond MAX_RESAMPLED_TILT_DEG; notes a
     GantryDetectorTilt that differs from the positions' tilt.
     """
-    along = pos @ normal
     inplane = pos - along[:, None] * normal
     design = np.stack([np.ones_like(along), along], axis=1)
     (start, shear), *_ = np.linalg.lstsq(design, inplane, rcond=None)  # in-plane mm per mm
     tilt = math.degrees(math.atan(float(np.linalg.norm(shear))))
     off = np.max(np.abs(inplane - design @ np.stack([start, shear])), axis=1)
-    k = np.arange(len(pos), dtype=np.float64)
-    (a0, da), *_ = np.linalg.lstsq(np.stack([np.ones_like(k), k], axis=1), along, rcond=None)
-    tol = max(GRID_TOL_MM, GRID_TOL_FRACTION * float(da))
+    a0, da = grid
+    tol = _grid_tol(da)
     if np.max(off) > tol:
         bad = int(np.argmax(off))
         raise CTLoadError(
@@ -498,8 +503,9 @@ def _check_tilt(order: list[DicomHeader], pos: NDArray[np.float64], normal: NDAr
     return tilt, origin, step
 
 
-def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> None:
-    """Refuse gaps (missing slices) and positions off a uniform grid.
+def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> tuple[float, float]:
+    """Refuse gaps (missing slices) and positions off a uniform grid; returns the fitted grid
+    (first position, step) along the normal.
 
     Parameters
     ----------
@@ -524,7 +530,7 @@ def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> None
     step, start = np.polyfit(k, along, 1)
     residual = along - (start + step * k)
     worst = int(np.argmax(np.abs(residual)))
-    tol = max(GRID_TOL_MM, GRID_TOL_FRACTION * step)
+    tol = _grid_tol(step)
     if abs(residual[worst]) > tol:
         raise CTLoadError(
             order[0].path.parent,
@@ -534,6 +540,7 @@ def _check_spacing(order: list[DicomHeader], along: NDArray[np.float64]) -> None
             f"grid of {step:.4f} mm steps (tolerance {tol:.3f} mm)",
             files=(str(order[worst].path),),
         )
+    return float(start), float(step)
 
 
 def _decoder_hint(ts: UID) -> str:
