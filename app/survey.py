@@ -37,6 +37,7 @@ from app.devices.sim.world import (
     anatomy_from_phantom,
     anatomy_from_plan,
 )
+from app.pipeline.airway_names import carina_branch
 from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.perception import Perceiver, describe_perceiver
 from app.pipeline.phantom import PhantomTruth, load_phantom_truth
@@ -329,14 +330,11 @@ def target_points(tree: AirwayTree) -> dict[str, list[float]]:
     :data:`TARGET_AIRWAYS` that ``tree`` names, the paper's six."""
     targets = {}
     for name in TARGET_AIRWAYS:
-        # the main carina ends the distal trachea where a tracheal bronchus branches above it
-        names = ("Distal trachea", name) if name == "Trachea" else (name,)
-        for n in names:
-            try:
-                targets[name] = [float(v) for v in tree.by_name(n).points[-1]]
-                break
-            except (KeyError, ValueError):
-                continue
+        try:  # "Trachea": the main carina, below a tracheal bronchus where there is one
+            branch = carina_branch(tree) if name == "Trachea" else tree.by_name(name)
+            targets[name] = [float(v) for v in branch.points[-1]]
+        except (KeyError, ValueError):
+            continue
     return targets
 
 

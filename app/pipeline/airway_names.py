@@ -26,9 +26,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from app.pipeline.airway_tree import AirwayTree
+from app.pipeline.airway_tree import AirwayTree, Branch
 
-__all__ = ["Landmark", "NamingResult", "name_branches"]
+__all__ = ["CARINA_BRANCHES", "Landmark", "NamingResult", "carina_branch", "name_branches"]
+
+#: The names of the branch whose distal end is the main carina, the first one named wins: the
+#: distal trachea below a tracheal bronchus, else the trachea.
+CARINA_BRANCHES = ("Distal trachea", "Trachea")
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,16 @@ _LANDMARKS = (
     ("lmb_bifurcation", "left secondary carina (LUL / LLL)", "LMB"),
     ("lul_bifurcation", "lingular carina (upper division / lingula)", "LUL"),
 )
+
+
+def carina_branch(tree: AirwayTree) -> Branch:
+    """The branch of a named ``tree`` that ends at the main carina (KeyError if none)."""
+    for name in CARINA_BRANCHES:
+        try:
+            return tree.by_name(name)
+        except KeyError:
+            continue
+    raise KeyError("no branch ends at the main carina (no trachea named)")
 
 
 def _subtree(tree: AirwayTree, bid: int) -> list[int]:
@@ -111,7 +125,7 @@ def name_branches(tree: AirwayTree) -> NamingResult:
     side = _side_branch_of_trachea(tree)
     if side is not None:
         carina_branch, spur = side
-        carina_name = names[carina_branch] = "Distal trachea"
+        carina_name = names[carina_branch] = CARINA_BRANCHES[0]
         where = "right" if _centroid(tree, spur)[0] < tree[0].points[-1][0] else "left"
         if tree[spur].child_ids or tree[spur].length_mm >= SPUR_MM:
             names[spur] = "Tracheal bronchus"
