@@ -621,6 +621,8 @@ class Autopilot:
         """Resume by itself after a watchdog stop when a fresh frame and its prediction came
         within ``watchdog_recover_s`` (a transient stall); later, the operator resumes. A stop
         that comes while the robot resumes wins (the robot is stopped again)."""
+        if self._watchdog_at is None:  # nothing to recover from (read again under the lock)
+            return
         with self._cmd_lock:  # after a command in flight (a teleop), before the next one
             with self._lock:
                 at = self._watchdog_at

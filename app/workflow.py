@@ -49,8 +49,8 @@ from app.ct_source import (
     describe_series,
     list_series,
 )
+from app.pipeline.metrics import target_errors_mm
 from app.pipeline.perception import describe_perceiver
-from app.pipeline.transforms import transform_points
 from app.sessions import (
     SessionError,
     SessionIndex,
@@ -859,9 +859,7 @@ class Workflow:
         points = list(target_points(reference).values())
         if not points:
             return None
-        p = np.array(points, dtype=np.float64)
-        back = transform_points(np.asarray(reg.ct_T_em) @ truth, p)
-        return float(np.linalg.norm(back - p, axis=1).mean())
+        return float(target_errors_mm(reg.ct_T_em, np.linalg.inv(truth), np.array(points)).mean())
 
     # ------------------------------------------------------------------ Export
     def _require_accepted(self, action: str) -> None:

@@ -107,7 +107,7 @@ def process_runs(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except OSError:  # it exists but is not ours to signal, or a pid out of range
+    except (OSError, OverflowError):  # not ours to signal, or a pid out of range
         return True
     return True
 

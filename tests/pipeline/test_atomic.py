@@ -13,6 +13,7 @@ import pytest
 
 from app.pipeline.atomic import (
     atomic_dir,
+    process_runs,
     process_start_ticks,
     remove_stale_temporaries,
     write_bytes_atomic,
@@ -167,3 +168,8 @@ def test_a_process_start_time_names_one_process():
         child.kill()
         child.wait()
     assert process_start_ticks(child.pid) is None
+
+
+def test_a_pid_out_of_any_range_may_be_running():
+    """A hand-edited pid too large for the system is "cannot tell", not a crash."""
+    assert process_runs(2 ** 70) is True

@@ -66,7 +66,7 @@ from numpy.typing import NDArray
 from torch import distributed as dist
 
 from app.pipeline.airway_tree import AirwayTree
-from app.pipeline.amapt.dataset import AmaptDataset
+from app.pipeline.amapt.dataset import AmaptDataset, tree_sha256
 from app.pipeline.amapt.gaze import NoGazeError, physician_attention_map, synthetic_gaze
 from app.pipeline.amapt.losses import LossWeights, amapt_loss, targets_from_batch
 from app.pipeline.amapt.model import (
@@ -482,7 +482,7 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
     """
     t_start = clock()
     sha = dataset.manifest.get("plan", {}).get("tree_sha256")
-    if tree is not None and isinstance(sha, str) and tree_signature(tree)["tree_sha256"] != sha:
+    if tree is not None and isinstance(sha, str) and tree_sha256(tree) != sha:
         raise ValueError("the airway tree given is not the one this data set was made from "
                          f"({dataset.path}); its generations would be read for another plan's "
                          "airway ids: give the data set's own tree.json, or none")
