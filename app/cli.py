@@ -43,14 +43,20 @@ def _add_phantom_options(p: argparse.ArgumentParser) -> None:
                    help="head-first or feet-first supine (slice order and axes written)")
 
 
+def _refuse_existing_out(args: argparse.Namespace) -> None:
+    """FileExistsError when ``args.out`` exists and ``--overwrite`` was not given (checked
+    before a command's work, so that a long run does not end in the refusal)."""
+    if args.out.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
+
+
 def cmd_phantom(args: argparse.Namespace) -> int:
 
     from app.pipeline.phantom import build_phantom, write_phantom
     from app.pipeline.preview import coronal_preview
 
     config = _phantom_config(args)
-    if args.out.exists() and not args.overwrite:  # before the build's seconds, not after
-        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
+    _refuse_existing_out(args)  # before the build's seconds, not after
     log.info("building phantom seed %d at %s mm", config.seed, config.spacing_mm)
     phantom = build_phantom(config)
     out = write_phantom(phantom, args.out, overwrite=args.overwrite)
@@ -104,8 +110,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from app.pipeline.segmentation import SegmentationError
     from app.pipeline.volume import load_ct
 
-    if args.out.exists() and not args.overwrite:
-        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
+    _refuse_existing_out(args)
     ct = load_ct(args.ct_path, series_uid=args.series_uid)
     with tqdm(total=100, desc="planning", unit="%", disable=args.quiet,
               bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}") as bar:
@@ -172,8 +177,7 @@ def cmd_register(args: argparse.Namespace) -> int:
                                     "centerline.csv; make one with spreg plan)")
     else:
         target = args.centerline
-    if args.out.exists() and not args.overwrite:
-        raise FileExistsError(f"{args.out} already exists (use --overwrite to replace it)")
+    _refuse_existing_out(args)
     traj = read_trajectory_csv(args.trajectory)
     for note in traj.notes:
         print(f"note: {args.trajectory}: {note}", file=sys.stderr)
@@ -398,7 +402,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.tree is None and tree is not None:
         from app.pipeline.amapt.dataset import tree_sha256
 
-        if tree_sha256(tree) != ds.manifest.get("plan", {}).get("tree_sha256"):
+        if tree_sha256(tree) != ds.tree_sha256:
             print(f"note: {tree_path} is no longer the data set's airway tree (planned again?): "
                   "validation covers all airways", file=sys.stderr)
             tree = None
@@ -406,8 +410,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         from app.pipeline.amapt.model import read_model_tree
 
         init_tree = read_model_tree(args.init)
-        sha = ds.manifest.get("plan", {}).get("tree_sha256")
-        if init_tree is not None and isinstance(sha, str) and init_tree["tree_sha256"] != sha:
+        if (init_tree is not None and ds.tree_sha256 is not None
+                and init_tree["tree_sha256"] != ds.tree_sha256):
             print(f"note: {args.init} was trained on another airway tree: its backbone and "
                   "attention carry over, while its per-airway heads, which stand for that "
                   "tree's airway ids, are relearned for this data set's (a longer run than a "

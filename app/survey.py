@@ -159,11 +159,9 @@ def check_weights_fit_plan(model_path: str | os.PathLike, plan: Plan) -> None:
     trained on and it is not ``plan``'s (:func:`~app.pipeline.amapt.tree_match.match_tree`):
     their airway ids would name other airways, and the robot would be steered toward the
     wrong ones. Weights that record no tree pass."""
-    from app.pipeline.amapt.model import read_model_tree
-    from app.pipeline.amapt.tree_match import match_tree
+    from app.pipeline.amapt.model import weights_tree_mismatch
 
-    trained = read_model_tree(model_path)
-    why = None if trained is None else match_tree(trained, plan.tree)
+    why = weights_tree_mismatch(model_path, plan.tree)
     if why is not None:
         raise WeightsPlanMismatch(
             f"the AMAPT weights {Path(model_path).name} were trained on another airway tree "

@@ -332,12 +332,10 @@ def _check_models_name_the_tree(models: dict, tree, tree_path) -> None:
     """Exit when a model was trained on another airway tree than the labels' (the plan's with
     ``--tree``, else the phantom's truth, whose ids are ordered otherwise): its ids would be
     scored against other airways' labels, and the figures would mean nothing."""
-    from app.pipeline.amapt.model import read_model_tree
-    from app.pipeline.amapt.tree_match import match_tree
+    from app.pipeline.amapt.model import weights_tree_mismatch
 
     for name, path in models.items():
-        trained = read_model_tree(path)
-        why = None if trained is None else match_tree(trained, tree)
+        why = weights_tree_mismatch(path, tree)
         if why is not None:
             labels = f"--tree {tree_path}" if tree_path else "the phantom's true tree"
             raise SystemExit(f"{path} ({name}) was trained on another airway tree than the "

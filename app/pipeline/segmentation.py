@@ -243,13 +243,18 @@ def _slice(arr: NDArray, axis: int, s: int) -> NDArray:
     return np.take(arr, s, axis=axis)
 
 
+def _largest_component(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The largest connected component of ``mask`` (all False when it has none)."""
+    lab, n = ndi.label(mask)
+    if n == 0:
+        return np.zeros(mask.shape, dtype=bool)
+    sizes = ndi.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+    return lab == 1 + int(np.argmax(sizes))
+
+
 def _body_2d(sm2: NDArray, body_hu: float) -> NDArray[np.bool_]:
     """The body on one slice: the largest non-air component, holes filled."""
-    lab, n = ndi.label(sm2 > body_hu)
-    if n == 0:
-        return np.zeros(sm2.shape, dtype=bool)
-    sizes = ndi.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
-    return ndi.binary_fill_holes(lab == 1 + int(np.argmax(sizes)))
+    return ndi.binary_fill_holes(_largest_component(sm2 > body_hu))
 
 
 def _inside_body(sm: NDArray, axis: int, spacing_mm: NDArray, cfg: SegmentationConfig
@@ -267,12 +272,10 @@ def _inside_body(sm: NDArray, axis: int, spacing_mm: NDArray, cfg: SegmentationC
     inside = np.zeros(sm.shape, dtype=bool)
     for k in range(sm.shape[axis]):
         sec = np.take(sm, k, axis=axis)
-        small = sec[::step[0], ::step[1]] > cfg.body_hu
-        lab, n = ndi.label(small)
-        if n == 0:
+        body = _largest_component(sec[::step[0], ::step[1]] > cfg.body_hu)
+        if not body.any():
             continue
-        sizes = ndi.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
-        body = np.pad(lab == 1 + int(np.argmax(sizes)), ((r[0], r[0]), (r[1], r[1])))
+        body = np.pad(body, ((r[0], r[0]), (r[1], r[1])))
         body = ndi.binary_fill_holes(ndi.binary_closing(body, structure=disk))
         body = body[r[0]:-r[0], r[1]:-r[1]]
         full = np.repeat(np.repeat(body, step[0], axis=0), step[1], axis=1)

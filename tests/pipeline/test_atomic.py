@@ -19,6 +19,7 @@ from app.pipeline.atomic import (
     write_bytes_atomic,
     write_json_atomic,
 )
+from tests.processes import ended_pid
 
 
 def _mode(path) -> int:
@@ -77,22 +78,12 @@ def test_json_is_written_without_nan_or_infinity(tmp_path):
     assert doc == {"rms_mm": None, "q": {"a": [None, 1.5]}, "t": [None, 2]}
 
 
-def _dead_pid() -> int:
-    """A process id that no running process has (a child that has exited and been reaped)."""
-    import subprocess
-    import sys
-
-    child = subprocess.Popen([sys.executable, "-c", "pass"])
-    child.wait()
-    return child.pid
-
-
 def test_an_overwrite_cut_between_its_renames_is_undone_by_the_next(tmp_path):
     target = tmp_path / "plan"
     with atomic_dir(target) as d:
         (d / "tree.json").write_text("old")
     # what a process killed after its first rename leaves: the old folder aside, none in place
-    os.replace(target, tmp_path / f".plan.old-{_dead_pid()}")
+    os.replace(target, tmp_path / f".plan.old-{ended_pid()}")
     with pytest.raises(FileExistsError):  # restored first, so it is there to refuse
         with atomic_dir(target) as d:
             pass

@@ -5,14 +5,13 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from app.sessions import SessionError, Status, load_session
 from app.sessions.reader import read_session_json
+from tests.processes import ended_pid
 from tests.sessions.synthetic import record_synthetic
 
 
@@ -144,13 +143,6 @@ def test_summary_that_is_not_a_mapping_reads_as_empty_with_a_note(session: Path,
     assert any("summary is not a mapping" in n for n in s.notes)
 
 
-def _dead_pid() -> int:
-    """The id of a process of this host that has ended (and been waited for)."""
-    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                           capture_output=True, text=True, check=True)
-    return int(child.stdout)
-
-
 @pytest.mark.parametrize("writer, want", [
     ("dead", Status.INTERRUPTED),  # same host, process gone
     ("alive", Status.RECORDING),  # this very process: still recording
@@ -178,13 +170,13 @@ def test_recording_status_of_a_dead_writer_on_this_host_is_interrupted(
         pytest.skip("this system does not tell its pid namespace")
     no_start = {k: v for k, v in me.items() if k != "started"}
     old = {k: me[k] for k in ("host", "pid", "boot_id")}
-    meta["writer"] = {"dead": dict(me, pid=_dead_pid()), "alive": me,
-                      "elsewhere": dict(me, host=me["host"] + "-other", pid=_dead_pid()),
+    meta["writer"] = {"dead": dict(me, pid=ended_pid()), "alive": me,
+                      "elsewhere": dict(me, host=me["host"] + "-other", pid=ended_pid()),
                       "rebooted": dict(me, boot_id="another-boot"),
                       "pid reused": dict(me, started=(me["started"] or 0) - 1),
                       "no start time": no_start,
-                      "other namespace": dict(me, pid=_dead_pid(), pid_ns=(me["pid_ns"] or 0) + 1),
-                      "old writer, dead": dict(old, pid=_dead_pid()), None: None}[writer]
+                      "other namespace": dict(me, pid=ended_pid(), pid_ns=(me["pid_ns"] or 0) + 1),
+                      "old writer, dead": dict(old, pid=ended_pid()), None: None}[writer]
     if writer is None:
         del meta["writer"]
     meta_path.write_text(json.dumps(meta))

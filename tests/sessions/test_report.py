@@ -21,6 +21,7 @@ from app.sessions.report import (
     side_by_side,
     write_report,
 )
+from tests.processes import ended_pid
 from tests.sessions.synthetic import record_synthetic
 
 TRUE_CT_T_EM = make_transform(rotation_about_axis([0, 0, 1], 0.3), [10.0, -5.0, 2.0])
@@ -240,17 +241,12 @@ def test_sessions_show_what_perceived_in_the_table_and_the_html(tmp_path):
 
 
 def test_figures_of_a_killed_session_with_an_odd_summary(tmp_path):
-    import subprocess
-    import sys
-
     from app.sessions import Status
 
     folder = record_synthetic(tmp_path / "s", seconds=0.2)[1].folder
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True)
     meta = json.loads((folder / "session.json").read_text())
     meta.update(status=Status.RECORDING, summary=["not", "a", "mapping"],
-                writer=dict(meta["writer"], pid=int(dead.stdout)))  # as a killed one leaves
+                writer=dict(meta["writer"], pid=ended_pid()))  # as a killed one leaves
     (folder / "session.json").write_text(json.dumps(meta))
     f = session_figures(folder)
     assert f.outcome == Status.INTERRUPTED and f.landmarks_reached is None

@@ -23,6 +23,7 @@ _LAZY = {
     "read_model_config": "model",
     "read_model_tree": "model",
     "save_model": "model",
+    "weights_tree_mismatch": "model",
     "token_grid": "model",
     "AmaptLoss": "losses",
     "AmaptTargets": "losses",

@@ -610,6 +610,13 @@ class AmaptDataset:
     def shards(self) -> list[dict]:
         return list(self.manifest["shards"])
 
+    @property
+    def tree_sha256(self) -> str | None:
+        """SHA-256 of the airway tree the frames were labelled from (:func:`tree_sha256`), or
+        None for a manifest that does not record it."""
+        sha = self.manifest.get("plan", {}).get("tree_sha256")
+        return sha if isinstance(sha, str) else None
+
     def load_shard(self, i: int, *, verify: bool = True) -> dict[str, NDArray]:
         """Arrays of shard ``i`` (keys as in the module docstring); checks its SHA-256 first."""
         entry = self.manifest["shards"][i]

@@ -31,7 +31,7 @@ import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
@@ -40,8 +40,11 @@ from numpy.typing import ArrayLike
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 - the usual alias
 
-from app.pipeline.amapt.tree_match import validate_signature
+from app.pipeline.amapt.tree_match import match_tree, validate_signature
 from app.pipeline.atomic import write_bytes_atomic
+
+if TYPE_CHECKING:
+    from app.pipeline.airway_tree import AirwayTree
 
 __all__ = [
     "POSITION_UNIT_MM",
@@ -57,6 +60,7 @@ __all__ = [
     "read_model_config",
     "read_model_tree",
     "save_model",
+    "weights_tree_mismatch",
     "write_int8_calibration",
     "token_grid",
 ]
@@ -375,6 +379,14 @@ def read_model_tree(path: str | os.PathLike) -> dict | None:
         return validate_signature(json.loads(text))
     except (TypeError, ValueError) as exc:
         raise ModelFileError(f"{p}: bad field 'trained_on': {exc}") from None
+
+
+def weights_tree_mismatch(path: str | os.PathLike, tree: AirwayTree) -> str | None:
+    """Why the weights in ``path`` do not name ``tree``'s airways
+    (:func:`~app.pipeline.amapt.tree_match.match_tree`), or None when they do or record no
+    tree."""
+    trained = read_model_tree(path)
+    return None if trained is None else match_tree(trained, tree)
 
 
 def load_model(path: str | os.PathLike, *, device: torch.device | str = "cpu") -> AmaptModel:

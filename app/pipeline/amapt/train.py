@@ -355,15 +355,15 @@ def _any(flag: bool, env: _Dist, device: torch.device) -> bool:
 def _dataset_id(dataset: AmaptDataset) -> dict:
     m = dataset.manifest
     return {"n_frames": len(dataset), "seed": m.get("seed"),
-            "tree_sha256": m.get("plan", {}).get("tree_sha256"),
+            "tree_sha256": dataset.tree_sha256,
             "shards": [s["sha256"] for s in m.get("shards", [])]}
 
 
 def _trained_on(dataset: AmaptDataset, tree: AirwayTree | None) -> dict | None:
     """The signature of the data set's airway tree for the model file: the whole signature
     when ``tree`` is that tree, its SHA-256 alone otherwise, None for a manifest without it."""
-    sha = dataset.manifest.get("plan", {}).get("tree_sha256")
-    if not isinstance(sha, str):
+    sha = dataset.tree_sha256
+    if sha is None:
         return None
     if tree is not None:
         sig = tree_signature(tree)
@@ -481,8 +481,8 @@ def train(config: TrainConfig, dataset: AmaptDataset, out_dir: str | os.PathLike
     the checkpoint belongs to another run.
     """
     t_start = clock()
-    sha = dataset.manifest.get("plan", {}).get("tree_sha256")
-    if tree is not None and isinstance(sha, str) and tree_sha256(tree) != sha:
+    sha = dataset.tree_sha256
+    if tree is not None and sha is not None and tree_sha256(tree) != sha:
         raise ValueError("the airway tree given is not the one this data set was made from "
                          f"({dataset.path}); its generations would be read for another plan's "
                          "airway ids: give the data set's own tree.json, or none")
