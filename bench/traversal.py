@@ -118,11 +118,10 @@ def summarise(rows: list[dict], drivers: list[str]) -> dict:
                 continue
             pairs = [(base[r["seed"]], r) for r in rows if r["driver"] == d and r["seed"] in base]
             out["paired_vs_amapt"][d] = {}
-            for m in metrics:  # a failed case is NaN: left out of the tests, and counted
-                a, b = (np.array([np.nan if r[m] is None else r[m] for r in side], dtype=float)
-                        for side in zip(*pairs, strict=True)) if pairs else (np.zeros(0),) * 2
-                if (np.isfinite(a) & np.isfinite(b)).sum() >= 2:
-                    out["paired_vs_amapt"][d][m] = asdict(compare_paired(a, b))
+            for m in metrics:  # a failed case is None: left out of the tests, and counted
+                c = compare_paired([ra[m] for ra, _ in pairs], [rb[m] for _, rb in pairs])
+                if c.n >= 2:
+                    out["paired_vs_amapt"][d][m] = asdict(c)
     return out
 
 

@@ -27,11 +27,11 @@ Traversal and registration measures follow the SpReg paper (section III):
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from app.pipeline.airway_tree import ANATOMICAL_NAMES, AirwayTree
 
@@ -246,20 +246,27 @@ class PairedComparison:
     n_dropped: int = 0
 
 
-def compare_paired(a: NDArray, b: NDArray) -> PairedComparison:
+def _sample(values: ArrayLike | Sequence[float | None]) -> NDArray[np.float64]:
+    """A 1-D float sample in which a missing value (None) is NaN."""
+    if isinstance(values, np.ndarray):
+        return values.astype(np.float64, copy=False)
+    return np.array([math.nan if v is None else v for v in values], dtype=np.float64)
+
+
+def compare_paired(a: ArrayLike | Sequence[float | None], b: ArrayLike | Sequence[float | None]
+                   ) -> PairedComparison:
     """Paired t-test and Wilcoxon signed-rank test of ``a`` against ``b``, both two-sided.
 
     A p-value is NaN where its test is not defined: fewer than 2 pairs, every difference zero,
     or (t-test) every difference the same, where the SD of the differences is zero and t is
     infinite (scipy would give p = 0). Differences within rounding of the values (1e-12 of
     their size) count as zero. The SD of the differences is NaN for one pair. Pairs with a NaN
-    or infinite value (a failed case: pass NaN for it) are left out and counted in
+    or infinite value (a failed case: pass NaN or None for it) are left out and counted in
     ``n_dropped``; with none left the means are NaN.
     """
     from scipy import stats
 
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
+    a, b = _sample(a), _sample(b)
     if a.shape != b.shape or a.ndim != 1:
         raise ValueError(f"need two equal-length 1-D samples, got {a.shape} and {b.shape}")
     keep = np.isfinite(a) & np.isfinite(b)

@@ -245,11 +245,11 @@ def _means(figures: Sequence[SessionFigures]) -> dict[str, tuple[float, float, i
 def _paired(a: Sequence[SessionFigures], b: Sequence[SessionFigures]
             ) -> dict[str, PairedComparison]:
     out = {}
-    for attr, _, _ in METRICS:  # a figure missing on either side (a failed case) is NaN:
-        va, vb = (np.array([math.nan if (v := getattr(f, attr)) is None else v for f in side],
-                           dtype=np.float64) for side in (a, b))  # left out, and counted
-        if len(va) and (np.isfinite(va) & np.isfinite(vb)).any():
-            out[attr] = compare_paired(va, vb)
+    for attr, _, _ in METRICS:  # a figure missing on either side (a failed case) is None:
+        c = compare_paired([getattr(f, attr) for f in a],  # left out, and counted
+                           [getattr(f, attr) for f in b])
+        if c.n:
+            out[attr] = c
     return out
 
 

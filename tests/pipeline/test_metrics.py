@@ -136,6 +136,9 @@ def test_compare_paired_against_a_hand_computed_example_and_drops_failed_pairs()
     with_failed = compare_paired(np.append(a, np.nan), np.append(b, 2.0))
     assert (with_failed.n, with_failed.n_dropped) == (4, 1)
     assert with_failed.t_test_p == pytest.approx(r.t_test_p)
+    missing = compare_paired([None, *a], [9.0, *b])  # a list with None for a failed case
+    assert (missing.n, missing.n_dropped) == (4, 1)
+    assert missing.t_test_p == pytest.approx(r.t_test_p)
     none = compare_paired(np.array([np.nan]), np.array([1.0]))
     assert none.n == 0 and np.isnan(none.mean_a) and np.isnan(none.t_test_p)
 
