@@ -27,7 +27,7 @@ from app.sessions import (
     write_result,
 )
 from app.sessions.recorder import VIDEO_AT_RISK_S
-from tests.sessions.synthetic import assert_same_image, frame_image, record_synthetic
+from tests.sessions.synthetic import assert_same_image, em_sample, frame_image, record_synthetic
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -284,29 +284,34 @@ def test_set_summary_saves_the_outcome_before_the_session_ends(tmp_path: Path) -
     rec.close()
 
 
-def test_flush_flushes_every_stream_and_the_video_although_one_fails(tmp_path: Path) -> None:
+def test_flush_flushes_every_stream_and_the_video_although_one_fails(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from app.devices.base import RobotState
 
     rec = SessionRecorder(tmp_path / "s", SessionMeta("c"), flush_interval_s=3600.0)
     rec._video.max_at_risk_s = 0.0  # any frame in OpenCV's buffer is due: tick closes the segment
+    real_fsync = os.fsync
+    em_fd = rec._em.file.fileno()
 
-    def broken(*, sync: bool = True) -> None:
-        raise OSError(errno.EIO, "Input/output error")
+    def fsync(fd: int) -> None:  # the disk fails for em.csv alone
+        if fd == em_fd:
+            raise OSError(errno.EIO, "Input/output error")
+        real_fsync(fd)
 
-    rec._em.flush = broken  # type: ignore[method-assign]  # only em.csv fails to flush
+    monkeypatch.setattr(os, "fsync", fsync)
     for i in range(5):
+        rec.record_em(em_sample(float(i), i))
         rec.record_robot_state(RobotState(float(i), 1.0 * i, 0.0, 0.0, 0.0))
         rec.record_event("tick", t_s=float(i))
         rec.record_frame(CameraFrame(float(i), frame_image(i), i))
     with pytest.raises(OSError, match="Input/output"):  # the first failure, after the rest
         rec.flush()
-    try:
-        with load_session(tmp_path / "s") as s:  # what a kill now would leave
-            assert len(s.robot) == 5 and len(s.events) == 5
-            assert len(s.frames) == 5  # the segment was closed, so its frames are on disk
-    finally:
-        rec._em.flush = lambda *, sync=True: None  # type: ignore[method-assign]
-        rec.close()
+    assert isinstance(rec.error, OSError) and rec.error.errno == errno.EIO
+    with load_session(tmp_path / "s") as s:  # what a kill now would leave
+        assert len(s.robot) == 5 and len(s.events) == 5
+        assert len(s.frames) == 5  # the segment was closed, so its frames are on disk
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    rec.close()
 
 
 def test_close_can_be_retried_when_session_json_cannot_be_written(
