@@ -76,6 +76,8 @@ class ReviewPanel:
         self.names = names
         self.session: Session | None = None
         self._points: Any = None  # the open session's EM positions in the frame drawn in
+        self._placed_for: str | None = None  # the plan loaded when they were placed
+        self._frame_note = self._info_head = self._info_notes = ""
         gui = client.gui
         self.table = gui.add_markdown("")
         self.pick = gui.add_dropdown("Session A", ("-",))
@@ -125,9 +127,7 @@ class ReviewPanel:
         if self.session is not None:
             self.session.close()
         s = self.session = self.review.open(sid)
-        frame: ReplayFrame = self.review.replay_frame(s)
-        pts = s.em.position_mm
-        self._points = pts if frame.ct_T_em is None else transform_points(frame.ct_T_em, pts)
+        self._place(s)
         t = s.em.t_s
         t0 = float(t[0]) if len(t) else 0.0
         t1 = float(t[-1]) if len(t) else 1.0
@@ -136,11 +136,25 @@ class ReviewPanel:
         summary = s.summary
         notes = "".join(f"\n- note: {n}" for n in s.notes)
         reg = s.results.get("registration", {})
-        self.info.content = (
+        self._info_head = (
             f"**{sid}**: status {s.status}, outcome {summary.get('outcome', '-')}; "
             f"{len(s.em)} EM samples, {len(s.frames)} frames, {len(s.predictions)} "
-            f"predictions; RMS {_num(reg.get('rms_mm'))} mm. 3D (purple): {frame.note}{notes}")
+            f"predictions; RMS {_num(reg.get('rms_mm'))} mm. 3D (purple): ")
+        self._info_notes = notes
+        self._show_info()
         self.seek()
+
+    def _place(self, s: Session) -> None:
+        """Map the session's EM positions into the frame they are drawn in, for the plan
+        loaded now (:meth:`Review.replay_frame`)."""
+        self._placed_for = self.review.plan_id()
+        frame: ReplayFrame = self.review.replay_frame(s)
+        pts = s.em.position_mm
+        self._points = pts if frame.ct_T_em is None else transform_points(frame.ct_T_em, pts)
+        self._frame_note = frame.note
+
+    def _show_info(self) -> None:
+        self.info.content = self._info_head + self._frame_note + self._info_notes
 
     def compare(self) -> None:
         a, b = self._chosen(self.pick, self.other)
@@ -155,6 +169,9 @@ class ReviewPanel:
         s = self.session
         if s is None:
             return
+        if self.review.plan_id() != self._placed_for:  # another CT loaded since it was opened
+            self._place(s)
+            self._show_info()
         t = float(self.time.value)
         upto = int(np.searchsorted(s.em.t_s, t, side="right"))
         self.show_trajectory(self._points, upto)
