@@ -5,8 +5,9 @@ clinical-size 512 x 512 x 400 phantom at 0.7 x 0.7 x 1.0 mm, each in a fresh pro
 its peak memory is its own, prints a table and writes ``bench/out/planning.json``.
 
 Measures (generations 0-6; ``app.pipeline.metrics``): TD, BD, leakage, centerline mean distance
-to truth (mm), lobar-name accuracy, the lumen surface's offset from the true wall (median per
-generation 0-4, mm, negative inside: the range over those generations is printed); per
+to truth (mm), lobar-name accuracy, segmental names (right of those assigned), the lumen
+surface's offset from the true wall (median per generation 0-4, mm, negative inside: the range
+over those generations is printed); per
 stage, time and peak traced memory (tracemalloc, which numpy reports its arrays to) besides
 the process's peak resident memory. The baseline in the
 same run is the central-airway stage alone (a single explosion-controlled threshold,
@@ -71,6 +72,8 @@ def _run(name: str, kwargs: dict, baseline: bool, queue) -> None:
         "stage_peak_gb": peaks,
         "td": s.tree_length_detected, "bd": s.branches_detected, "leakage": s.leakage,
         "centerline_mm": s.centerline_distance_mm, "names": s.name_accuracy,
+        "segments_assigned": len(s.segment_names_correct),
+        "segments_right": sum(s.segment_names_correct.values()),
         "branches": len(plan.tree), "true_branches": len(ph.tree),
         "surface_offset_mm": {o.generation: o.median_mm for o in offsets},
     })
@@ -93,7 +96,8 @@ def main(cases: list[str], baseline: bool) -> None:
                   f"surf {st['surface']:.1f})  peak {r['peak_gb']:.1f} GB (stages "
                   f"{max(r['stage_peak_gb'].values()):.1f})  "
                   f"TD {r['td']:.3f}  BD {r['bd']:.3f}  leak {r['leakage']:.3f}  "
-                  f"cl {r['centerline_mm']:.2f} mm  names {r['names']:.0%}  "
+                  f"cl {r['centerline_mm']:.2f} mm  names {r['names']:.0%}  segments "
+                  f"{r['segments_right']}/{r['segments_assigned']} right  "
                   f"surface {min(r['surface_offset_mm'].values()):+.2f}.."
                   f"{max(r['surface_offset_mm'].values()):+.2f} mm", flush=True)
     out = Path(__file__).resolve().parent / "out"

@@ -15,7 +15,8 @@ tools, each applied only when the topology allows it:
 - LMB -> LUL (subtree centroid higher) and LLL;
 - LUL -> Lingula (subtree centroid lower) and the upper division (unnamed).
 
-Segmental names are not assigned yet. Landmarks are the bifurcations at the distal ends of the
+Below the lobar bronchi, segmental names where confident (:mod:`app.pipeline.segmental_names`).
+Landmarks are the bifurcations at the distal ends of the
 trachea (the distal trachea when there is one), RMB, BronInt, LMB and LUL.
 """
 
@@ -27,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.pipeline.airway_tree import AirwayTree, Branch
+from app.pipeline.segmental_names import name_segments
 
 __all__ = ["CARINA_BRANCHES", "Landmark", "NamingResult", "carina_branch", "name_branches"]
 
@@ -71,21 +73,12 @@ def carina_branch(tree: AirwayTree) -> Branch:
     raise KeyError("no branch ends at the main carina (no trachea named)")
 
 
-def _subtree(tree: AirwayTree, bid: int) -> list[int]:
-    out, stack = [], [bid]
-    while stack:
-        b = stack.pop()
-        out.append(b)
-        stack.extend(tree[b].child_ids)
-    return out
-
-
 def _subtree_length(tree: AirwayTree, bid: int) -> float:
-    return sum(tree[b].length_mm for b in _subtree(tree, bid))
+    return sum(tree[b].length_mm for b in tree.subtree(bid))
 
 
 def _centroid(tree: AirwayTree, bid: int) -> NDArray[np.float64]:
-    pts = np.concatenate([tree[b].points for b in _subtree(tree, bid)])
+    pts = np.concatenate([tree[b].points for b in tree.subtree(bid)])
     return pts.mean(axis=0)
 
 
@@ -181,6 +174,9 @@ def name_branches(tree: AirwayTree) -> NamingResult:
             kids = two_largest(lul)
             if kids:
                 names[min(kids, key=lambda c: _centroid(tree, c)[2])] = "Lingula"
+    segments, segment_notes = name_segments(tree, names)
+    names.update(segments)
+    notes.extend(segment_notes)
     named = AirwayTree(tuple(replace(b, name=names.get(b.id)) for b in tree.branches))
     by_name = named.names
     # the RMB's end is the RUL / BronInt carina only when its upper branch is the RUL

@@ -268,6 +268,15 @@ class AirwayTree:
             out.append(self.branches[out[-1]].parent_id)
         return out
 
+    def subtree(self, branch_id: int) -> list[int]:
+        """Ids of ``branch_id`` and of every branch below it (depth first)."""
+        out, stack = [], [branch_id]
+        while stack:
+            b = stack.pop()
+            out.append(b)
+            stack.extend(self.branches[b].child_ids)
+        return out
+
     def path(self, from_id: int, to_id: int) -> list[int]:
         """Branch ids travelled from ``from_id`` to ``to_id`` through their common ancestor.
 

@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from app.pipeline.airway_tree import ANATOMICAL_NAMES, AirwayTree
+from app.pipeline.segmental_names import SEGMENTAL_NAMES
 
 __all__ = [
     "PairedComparison",
@@ -170,6 +171,8 @@ class PlanningScores:
     leakage: float
     centerline_distance_mm: float
     names_correct: dict[str, bool]
+    #: Per segmental name the plan assigned: whether it names the true branch of that name.
+    segment_names_correct: dict[str, bool] = field(default_factory=dict)
 
     @property
     def name_accuracy(self) -> float:
@@ -186,6 +189,8 @@ def score_planning(mask: NDArray[np.bool_], tree: AirwayTree, truth_mask: NDArra
         leakage(mask, truth_mask),
         centerline_distance_mm(tree, reference, max_generation=max_generation),
         name_accuracy(tree, reference),
+        {n: ok for n, ok in name_accuracy(tree, reference, SEGMENTAL_NAMES).items()
+         if n in tree.names},
     )
 
 

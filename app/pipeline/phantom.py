@@ -32,8 +32,8 @@ import numpy as np
 import trimesh
 from numpy.typing import ArrayLike, NDArray
 
-from app.pipeline._phantom_airways import WALL_FRACTION, grow_airways
-from app.pipeline._phantom_body import sample_body
+from app.pipeline._phantom_airways import WALL_FRACTION, AirwayModel, grow_airways
+from app.pipeline._phantom_body import BodyModel, sample_body
 from app.pipeline._phantom_image import VoxelGrid, paint_cones, paint_ct
 from app.pipeline.airway_tree import AirwayTree
 from app.pipeline.atomic import atomic_dir, write_json_atomic
@@ -52,6 +52,7 @@ __all__ = [
     "cached_phantom",
     "cones_mesh",
     "load_phantom_truth",
+    "phantom_airway_tree",
     "write_phantom",
 ]
 
@@ -183,9 +184,8 @@ class Phantom:
         return self.truth.tree
 
 
-def build_phantom(config: PhantomConfig | None = None) -> Phantom:
-    """Build the phantom CT and its ground truth (deterministic in ``config``)."""
-    config = config or PhantomConfig()
+def _anatomy(config: PhantomConfig) -> tuple[np.random.Generator, BodyModel, AirwayModel]:
+    """The phantom's body and airways, and the random stream the CT goes on drawing from."""
     rng = np.random.default_rng([config.seed, PHANTOM_VERSION])
     carina = np.array([rng.uniform(-8, 8), rng.uniform(-12, 4), rng.uniform(-230, -150)])
     trachea_length = rng.uniform(100.0, 120.0)
@@ -198,6 +198,19 @@ def build_phantom(config: PhantomConfig | None = None) -> Phantom:
         max_generation=config.max_generation,
         extra_branch_probability=config.extra_branch_probability,
     )
+    return rng, body, airways
+
+
+def phantom_airway_tree(config: PhantomConfig | None = None) -> AirwayTree:
+    """The true airway tree of the phantom of ``config``, without building its CT (seconds
+    less; the same tree as :func:`build_phantom`'s truth)."""
+    return _anatomy(config or PhantomConfig())[2].tree
+
+
+def build_phantom(config: PhantomConfig | None = None) -> Phantom:
+    """Build the phantom CT and its ground truth (deterministic in ``config``)."""
+    config = config or PhantomConfig()
+    rng, body, airways = _anatomy(config)
     spacing = np.asarray(config.spacing_mm)
     if config.matrix is None:
         shape = tuple(int(n) for n in np.ceil((body.fov_max - body.fov_min) / spacing) + 1)
