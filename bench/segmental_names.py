@@ -9,8 +9,9 @@ after perturbations a plan of a real patient shows:
 - ``cut``: every branch deeper than generation 4-6 removed (a segmentation stops early);
 - ``lost``: one segment's whole subtree removed (a segment the segmentation missed), besides
   the cut;
-- ``merged``: each unnamed branch between a lobar bronchus and its segments merged into its
-  parent with chance one half (two close bifurcations read as a trifurcation), besides the cut;
+- ``merged``: each unnamed branch between a lobar bronchus and its segments taken out with
+  chance one half, its children leaving its parent's end with its centerline in front of
+  theirs (two close bifurcations read as a trifurcation), besides the cut;
 - ``all``: all of the above.
 
 Per perturbation it prints how many segment names were assigned (of those whose branch is
@@ -55,10 +56,11 @@ def _rebuild(tree: AirwayTree, drop: set[int], merge: set[int]) -> tuple[AirwayT
     names = {b.id: b.name for b in tree.branches}
     for m in sorted(merge - gone, reverse=True):  # deepest first
         p = tree[m].parent_id
-        if p is None or p in gone or len(kids[p]) != 2:
+        if p is None or p in gone or len(kids[p]) != 2 or not kids[m]:
             continue
-        points[p] = np.concatenate([points[p], points[m][1:]])
-        radii[p] = np.concatenate([radii[p], radii[m][1:]])
+        for c in kids[m]:  # m's children now leave p's end, beside m's sibling
+            points[c] = np.concatenate([points[m], points[c][1:]])
+            radii[c] = np.concatenate([radii[m], radii[c][1:]])
         kids[p] = [c for c in kids[p] if c != m] + kids[m]
         gone.add(m)
     for b in tree.branches:  # a branch left with one child is one airway with it, as a plan

@@ -73,8 +73,6 @@ MARGIN = 0.3
 CLASH_MARGIN = 0.1
 #: What a segment missing from a labelling costs (summed cosine).
 MISSING_COST = 0.5
-#: Cuts examined per lobe at most (a lobe with many short branches is left unnamed).
-MAX_CUTS = 4000
 #: Segments whose bronchus is the first branch of the lobe's (the superior segments of the
 #: lower lobes leave the lower lobe bronchus's back wall before it divides into the basal ones).
 FIRST_BRANCHES = ("RB6", "LB6")
@@ -89,17 +87,34 @@ def _kept_children(tree: AirwayTree, bid: int) -> list[int]:
             if tree[c].child_ids or tree[c].length_mm >= SPUR_MM]
 
 
-def _cuts(tree: AirwayTree, bid: int, depth: int, limit: int) -> list[tuple[int, ...]]:
-    """The cuts of ``bid``'s subtree (itself, or a cut of each kept child), ``depth``
-    branchings below the lobar bronchus; at most ``limit``."""
+def _first_division(tree: AirwayTree, bid: int) -> list[int]:
+    """The kept children of ``bid``, or of the branch it continues into where it has one
+    (a lobar bronchus with a spur off it divides further on)."""
+    kids = _kept_children(tree, bid)
+    while len(kids) == 1:
+        kids = _kept_children(tree, kids[0])
+    return kids
+
+
+def _cuts(tree: AirwayTree, bid: int, depth: int, budget: int) -> list[tuple[int, ...]]:
+    """Every cut of ``bid``'s subtree of at most ``budget`` branches: itself, or (where it
+    divides, ``depth`` divisions below the lobar bronchus) a cut of each kept child."""
     out: list[tuple[int, ...]] = [(bid,)]
     kids = _kept_children(tree, bid)
-    if depth < MAX_DEPTH and len(kids) >= 2:  # a cut goes down at divisions only
-        per_child = [_cuts(tree, c, depth + 1, limit) for c in kids]
-        for combo in itertools.product(*per_child):
-            out.append(tuple(b for part in combo for b in part))
-            if len(out) >= limit:
-                break
+    if depth < MAX_DEPTH and 2 <= len(kids) <= budget:  # a cut goes down at divisions only
+        out.extend(_joint_cuts(tree, kids, depth + 1, budget))
+    return out
+
+
+def _joint_cuts(tree: AirwayTree, roots: Sequence[int], depth: int, budget: int
+                ) -> list[tuple[int, ...]]:
+    """Every union of one cut per branch of ``roots`` with at most ``budget`` branches."""
+    if not roots:
+        return [()]
+    out = []
+    for part in _cuts(tree, roots[0], depth, budget - (len(roots) - 1)):
+        out.extend(part + rest for rest in _joint_cuts(tree, roots[1:], depth,
+                                                        budget - len(part)))
     return out
 
 
@@ -121,34 +136,47 @@ def _clash(tree: AirwayTree, labelling: Mapping[int, int], protos: NDArray[np.fl
     """Why ``labelling`` (segment index -> branch) is doubtful, or None: a daughter of one
     named branch points a segment's way better than the branch given that segment's name
     (the named branch is then likely a trunk of two segments, and the labelling has filled
-    the lobe's count with another segment's daughters)."""
+    the lobe's count with another segment's daughters), or a daughter points the way of a
+    segment the labelling did not find at least :data:`CLASH_MARGIN` past
+    :data:`MIN_COSINE` (the same, one segment short)."""
     own = {p: float(_unit_direction(tree, b) @ protos[p]) for p, b in labelling.items()}
     for q, parent in labelling.items():
         for c in _kept_children(tree, parent):
             d = _unit_direction(tree, c)
-            for p in labelling:
-                if p != q and float(d @ protos[p]) > own[p] + CLASH_MARGIN:
+            for p in range(len(segments)):
+                if p == q:
+                    continue
+                if p not in labelling:  # a segment not found, whose way a daughter points
+                    if float(d @ protos[p]) >= MIN_COSINE + CLASH_MARGIN:
+                        return (f"a branch inside {segments[q][0]} points the way of "
+                                f"{segments[p][0]}, which was not found")
+                elif float(d @ protos[p]) > own[p] + CLASH_MARGIN:
                     return (f"a branch inside {segments[q][0]} points {segments[p][0]}'s way "
                             f"better than the branch that would be {segments[p][0]}")
     return None
 
 
-def _name_lobe(tree: AirwayTree, lobe: int, segments: Sequence[tuple[str, Sequence[float]]]
+Segment = tuple[str, Sequence[float]]
+
+
+def _name_lobe(tree: AirwayTree, roots: Sequence[int], segments: Sequence[Segment]
                ) -> tuple[dict[int, str], str | None]:
+    """Names for the segments of one lobe whose first branches are ``roots`` (the kept
+    children of its lobar bronchus), and why some were not named (None if all were)."""
     k = len(segments)
     protos = np.array([s[1] for s in segments], dtype=np.float64)
     protos /= np.linalg.norm(protos, axis=1, keepdims=True)
-    if not _kept_children(tree, lobe):
+    if len(roots) < 2:
         return {}, "does not divide"
-    cuts = [c for c in _cuts(tree, lobe, 0, MAX_CUTS) if c != (lobe,) and k - 1 <= len(c) <= k]
+    cuts = [c for c in _joint_cuts(tree, roots, 1, k) if len(c) >= k - 1]
     if not cuts:
-        return {}, f"has no {k} (or {k - 1}) branches that could be its segments"
+        return {}, f"has no {k} branches that could be its segments"
     direction = {b: _unit_direction(tree, b) for b in {b for c in cuts for b in c}}
     first_only = [segments[p][0] in FIRST_BRANCHES for p in range(k)]
     solutions: list[tuple[float, dict[int, int]]] = []  # score, segment index -> branch
     for cut in cuts:
         cos = np.array([direction[b] for b in cut]) @ protos.T
-        first = [tree[b].parent_id == lobe for b in cut]
+        first = [b in roots for b in cut]
         for score, perm in _labellings(cos, k):
             if all(cos[i, p] >= MIN_COSINE and (first[i] or not first_only[p])
                    for i, p in enumerate(perm)):
@@ -182,21 +210,27 @@ def name_segments(tree: AirwayTree, names: Mapping[int, str]) -> tuple[dict[int,
     -> name; the LUL's upper division is the LUL's child that is not the lingula), and a note
     saying how many were assigned and why the others were not (none without a lobe named)."""
     by_name = {v: k for k, v in names.items()}
-    lobes = {n: by_name[n] for n in SEGMENTS if n in by_name}
+    lobes = {n: _first_division(tree, by_name[n]) for n in SEGMENTS if n in by_name}
+    notes_extra = []
     if "LUL" in by_name and "Lingula" in by_name:
-        upper = [c for c in tree[by_name["LUL"]].child_ids if c != by_name["Lingula"]]
-        if len(upper) == 1:
-            lobes["LUL upper division"] = upper[0]
+        upper = [c for c in _kept_children(tree, by_name["LUL"]) if c != by_name["Lingula"]]
+        if len(upper) == 1:  # the upper division: its segments are below it
+            lobes["LUL upper division"] = _first_division(tree, upper[0])
+        elif len(upper) > 1:  # the LUL divides in three or more: they are its first branches
+            lobes["LUL upper division"] = upper
+        else:
+            notes_extra.append("LUL upper division: not found")
     out: dict[int, str] = {}
     why_not = []
-    for lobe_name, lobe in lobes.items():
-        got, why = _name_lobe(tree, lobe, SEGMENTS[lobe_name])
+    for lobe_name, roots in lobes.items():
+        got, why = _name_lobe(tree, roots, SEGMENTS[lobe_name])
         out.update(got)
         if why is not None:
             why_not.append(f"{lobe_name}: {why}")
+    why_not += notes_extra
     if not lobes:
         return out, []
-    wanted = sum(len(SEGMENTS[n]) for n in lobes)
+    wanted = sum(len(SEGMENTS[n]) for n in lobes) + 2 * len(notes_extra)
     note = f"segmental names: {len(out)} of {wanted} assigned"
     return out, [note + (f" (left unnamed where not confident: {'; '.join(why_not)})"
                          if why_not else "")]

@@ -97,3 +97,22 @@ def test_a_count_filled_with_another_segments_daughters_leaves_the_lobe_unnamed(
     got, notes = name_segments(tree, {0: "LLL"})
     assert got == {}
     assert "LLL" in notes[0] and "points LB9's way better" in notes[0]
+
+
+# a left upper lobe bronchus that divides in three at once: no branch holds the upper division
+_LUL_IN_THREE = {
+    0: ("LUL", None, (0, 0, 0), (10, -5, 5)),
+    1: (None, 0, (10, -5, 5), (12, 1, 15)),  # LB1+2, up and back
+    2: (None, 0, (10, -5, 5), (13, -15, 8)),  # LB3, forwards
+    3: ("Lingula", 0, (10, -5, 5), (15, -12, -3)),
+    4: (None, 1, (12, 1, 15), (13, 2, 17)),  # a 2 mm spur: not a segment
+    5: (None, 3, (15, -12, -3), (25, -18, -3)),  # LB4, out and forwards
+    6: (None, 3, (15, -12, -3), (17, -20, -11)),  # LB5, forwards and down
+}
+
+
+def test_an_upper_lobe_dividing_in_three_names_its_upper_segments_from_its_first_branches():
+    tree = small_tree(_LUL_IN_THREE)
+    got, notes = name_segments(tree, {0: "LUL", 3: "Lingula"})
+    assert got == {1: "LB1+2", 2: "LB3", 5: "LB4", 6: "LB5"}
+    assert notes == ["segmental names: 4 of 4 assigned"]
