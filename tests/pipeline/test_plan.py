@@ -18,6 +18,7 @@ from app.pipeline.plan import (
     make_plan,
     save_plan,
 )
+from app.pipeline.segmental_names import SEGMENTAL_NAMES
 from app.pipeline.segmentation import SegmentationError
 from app.pipeline.volume import CTVolume, SeriesInfo
 
@@ -69,6 +70,11 @@ def test_a_field_of_view_that_cuts_the_trachea_short_keeps_it_the_root(phantom, 
     assert short.tree.by_name("Trachea").id == 0 and {"RMB", "LMB"} <= set(short.tree.names)
 
 
+def _central(names) -> set[str]:
+    """The names above the segmental level (which a change of a few voxels may leave out)."""
+    return {n for n in names if n not in SEGMENTAL_NAMES}
+
+
 def _with_tube(ct: CTVolume, trachea: np.ndarray, tip_above_carina_mm: float) -> CTVolume:
     """The CT with an endotracheal tube down the trachea: a wall of 1.5 mm at +150 HU, air
     inside and air between it and the trachea's wall, from the top of the volume down to
@@ -93,7 +99,7 @@ def test_an_endotracheal_tube_gives_the_tree_without_it(phantom, plan):
     carina = plan.tree[0].points[-1]
     tubed = make_plan(_with_tube(phantom.ct, phantom.tree[0].points, 30.0))
     assert np.linalg.norm(tubed.tree[0].points[-1] - carina) < 3.0
-    assert set(tubed.tree.names) == set(plan.tree.names)
+    assert _central(tubed.tree.names) == _central(plan.tree.names)
     assert abs(len(tubed.tree) - len(plan.tree)) <= 2
     assert any("tube wall" in n for n in tubed.notes)
 
@@ -103,7 +109,7 @@ def test_a_tracheostomy_plans_like_the_airway_without_its_stoma(phantom, plan):
 
     stoma = make_plan(_tracheostomy(phantom)[0])  # refused before: the room's air joined in
     assert any("air outside the body" in n for n in stoma.notes)
-    assert set(stoma.tree.names) == set(plan.tree.names)  # the stoma is not a bronchus
+    assert _central(stoma.tree.names) == _central(plan.tree.names)  # the stoma: no bronchus
     assert sum(b.parent_id == 0 for b in stoma.tree.branches) == 2
     assert np.linalg.norm(stoma.tree[0].points[-1] - plan.tree[0].points[-1]) < 3.0
     for a, b in zip(stoma.landmarks, plan.landmarks, strict=True):
@@ -144,7 +150,7 @@ def test_a_tracheal_bronchus_is_named_and_the_carina_stays(phantom, plan):
     tb = make_plan(_with_tracheal_bronchus(phantom.ct, phantom.tree[0].points, 25.0))
     names = tb.tree.names
     assert {"Tracheal bronchus", "Distal trachea"} <= set(names)
-    assert set(names) - {"Tracheal bronchus", "Distal trachea"} == set(plan.tree.names)
+    assert _central(names) - {"Tracheal bronchus", "Distal trachea"} == _central(plan.tree.names)
     assert tb.tree[names["Tracheal bronchus"]].parent_id == 0
     assert any("tracheal bronchus (right)" in n for n in tb.notes)
     for a, b in zip(tb.landmarks, plan.landmarks, strict=True):
