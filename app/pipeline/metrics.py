@@ -48,6 +48,7 @@ __all__ = [
     "centerline_distance_mm",
     "leakage",
     "name_accuracy",
+    "segment_name_accuracy",
     "score_planning",
     "surface_offset_mm",
     "tree_length_detected",
@@ -121,6 +122,37 @@ def name_accuracy(tree: AirwayTree, reference: AirwayTree,
     return out
 
 
+#: The share of a named airway's votes its segment must have (:func:`segment_name_accuracy`).
+SEGMENT_MAJORITY = 0.8
+
+
+def segment_name_accuracy(tree: AirwayTree, reference: AirwayTree) -> dict[str, bool]:
+    """Per segmental name ``tree`` assigned: True if the airway it names lies in the
+    reference's segment of that name. A segment is a subtree, so the vote is over the named
+    branch's whole subtree: each of its centerline points counts for the segment of the
+    reference branch nearest it (the first segmental name on that branch's way up), and at
+    least :data:`SEGMENT_MAJORITY` of those in any segment must be in the named one (a trunk
+    of two segments is not either). (A name on a 2 mm stem, whose middle lies nearest
+    the neighbouring segment at the junction, is still judged by the airway it leads to.)"""
+    segment_of = np.full(len(reference), -1, dtype=np.int64)
+    ref_names = reference.names
+    for b in reference.branches:
+        up = next((a for a in reference.ancestors(b.id)
+                   if reference[a].name in SEGMENTAL_NAMES), None)
+        if up is not None:
+            segment_of[b.id] = up
+    out: dict[str, bool] = {}
+    for name, bid in tree.names.items():
+        if name not in SEGMENTAL_NAMES:
+            continue
+        pts = np.concatenate([tree[b].points for b in tree.subtree(bid)])
+        votes = segment_of[reference.nearest(pts).branch_id]
+        votes = votes[votes >= 0]
+        out[name] = bool(name in ref_names and len(votes) > 0
+                         and np.mean(votes == ref_names[name]) >= SEGMENT_MAJORITY)
+    return out
+
+
 @dataclass(frozen=True)
 class SurfaceOffset:
     """Signed distance (mm) of one generation's planned surface from the true one: negative
@@ -171,7 +203,8 @@ class PlanningScores:
     leakage: float
     centerline_distance_mm: float
     names_correct: dict[str, bool]
-    #: Per segmental name the plan assigned: whether it names the true branch of that name.
+    #: Per segmental name the plan assigned: whether it names an airway of the true segment of
+    #: that name (:func:`segment_name_accuracy`).
     segment_names_correct: dict[str, bool] = field(default_factory=dict)
 
     @property
@@ -189,8 +222,7 @@ def score_planning(mask: NDArray[np.bool_], tree: AirwayTree, truth_mask: NDArra
         leakage(mask, truth_mask),
         centerline_distance_mm(tree, reference, max_generation=max_generation),
         name_accuracy(tree, reference),
-        {n: ok for n, ok in name_accuracy(tree, reference, SEGMENTAL_NAMES).items()
-         if n in tree.names},
+        segment_name_accuracy(tree, reference),
     )
 
 

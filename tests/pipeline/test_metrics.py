@@ -154,3 +154,27 @@ def test_compare_paired_gives_no_p_where_a_test_is_not_defined():
     assert np.isnan(noise.wilcoxon_p)
     one = compare_paired(np.array([1.0]), np.array([0.0]))  # one pair: its SD is not 0
     assert one.n == 1 and np.isnan(one.sd_difference) and np.isnan(one.t_test_p)
+
+
+def test_a_segmental_name_is_right_where_its_airway_lies_in_that_segment():
+    from dataclasses import replace
+
+    from app.pipeline.metrics import segment_name_accuracy
+    from app.pipeline.phantom import PhantomConfig, phantom_airway_tree
+
+    truth = phantom_airway_tree(PhantomConfig(seed=0))
+    names = truth.names
+    assert all(segment_name_accuracy(truth, truth).values())
+    assert len(segment_name_accuracy(truth, truth)) == 18
+    rb4, rb5 = names["RB4"], names["RB5"]
+
+    def scored(renamed: dict) -> dict[str, bool]:
+        tree = AirwayTree(tuple(replace(b, name=renamed.get(b.id, b.name))
+                                for b in truth.branches))
+        return segment_name_accuracy(tree, truth)
+
+    got = scored({rb4: "RB5", rb5: "RB4",  # swapped: both wrong
+                  truth[names["RB9"]].child_ids[0]: "RB9", names["RB9"]: None})  # a daughter
+    assert got["RB4"] is False and got["RB5"] is False
+    assert got["RB9"] is True and got["RB1"] is True
+    assert scored({names["RLL"]: "RB9", names["RB9"]: None})["RB9"] is False  # the lobe
