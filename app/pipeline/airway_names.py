@@ -78,8 +78,7 @@ def _subtree_length(tree: AirwayTree, bid: int) -> float:
 
 
 def _centroid(tree: AirwayTree, bid: int) -> NDArray[np.float64]:
-    pts = np.concatenate([tree[b].points for b in tree.subtree(bid)])
-    return pts.mean(axis=0)
+    return tree.subtree_points(bid).mean(axis=0)
 
 
 #: A side branch of the trachea holds less than this share of the length below the trachea.

@@ -277,6 +277,10 @@ class AirwayTree:
             stack.extend(self.branches[b].child_ids)
         return out
 
+    def subtree_points(self, branch_id: int) -> NDArray[np.float64]:
+        """The centerline points of ``branch_id`` and of every branch below it, (N, 3) LPS mm."""
+        return np.concatenate([self.branches[b].points for b in self.subtree(branch_id)])
+
     def path(self, from_id: int, to_id: int) -> list[int]:
         """Branch ids travelled from ``from_id`` to ``to_id`` through their common ancestor.
 

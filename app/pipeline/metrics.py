@@ -145,8 +145,7 @@ def segment_name_accuracy(tree: AirwayTree, reference: AirwayTree) -> dict[str, 
     for name, bid in tree.names.items():
         if name not in SEGMENTAL_NAMES:
             continue
-        pts = np.concatenate([tree[b].points for b in tree.subtree(bid)])
-        votes = segment_of[reference.nearest(pts).branch_id]
+        votes = segment_of[reference.nearest(tree.subtree_points(bid)).branch_id]
         votes = votes[votes >= 0]
         out[name] = bool(name in ref_names and len(votes) > 0
                          and np.mean(votes == ref_names[name]) >= SEGMENT_MAJORITY)

@@ -78,10 +78,6 @@ MISSING_COST = 0.5
 FIRST_BRANCHES = ("RB6", "LB6")
 
 
-def _subtree_points(tree: AirwayTree, bid: int) -> NDArray[np.float64]:
-    return np.concatenate([tree[b].points for b in tree.subtree(bid)])
-
-
 def _kept_children(tree: AirwayTree, bid: int) -> list[int]:
     return [c for c in tree[bid].child_ids
             if tree[c].child_ids or tree[c].length_mm >= SPUR_MM]
@@ -127,7 +123,7 @@ def _labellings(cos: NDArray[np.float64], k: int):
 
 
 def _unit_direction(tree: AirwayTree, b: int) -> NDArray[np.float64]:
-    v = _subtree_points(tree, b).mean(axis=0) - tree[b].points[0]
+    v = tree.subtree_points(b).mean(axis=0) - tree[b].points[0]
     return v / max(float(np.linalg.norm(v)), 1e-9)
 
 
