@@ -20,6 +20,8 @@ knows no device) and returns a command:
   (when it is not seen again within ``max_search_mm`` of retraction or ``max_search_s``,
   e.g. with the scope already fully retracted, the airway is given up, see below; in the
   trachea the survey ends).
+  After ``search_relax_after_mm`` of retraction the bend is relaxed: held, a bend from a
+  turn that lost the airway keeps the camera on the wall all the way back.
   Seen and lost have two thresholds (hysteresis): an airway comes into view at
   ``visible_threshold`` and, while the scope advances in it, stays in view until its
   probability falls below ``lost_threshold`` for ``lost_after_s``, so a probability that
@@ -179,6 +181,16 @@ class ControllerConfig:
     # a bifurcation seen nearer is passed: networks put it 2-3 mm too far, and held to 3 mm
     # such a waypoint at the carina carries the tip on past the main bronchus to enter
     waypoint_pass_mm: float = 6.0
+    # a bifurcation predicted up to this much beyond the next airway's own point is still
+    # aimed at: the two estimates are that close within their errors (2-3 mm each), and
+    # aiming at the side branch's point from far back cuts the corner onto the parent's wall
+    waypoint_slack_mm: float = 4.0
+    # ... while the bifurcation is still this far ahead; nearer, the turn into the side
+    # branch has to begin, so there the side branch's own point wins again
+    waypoint_slack_beyond_mm: float = 12.0
+    # a search that has retracted this far without finding the airway relaxes the bend: the
+    # bend held from a turn that lost it points the camera at the wall all the way back
+    search_relax_after_mm: float = 10.0
     max_contacts: int = 12
     max_airway_s: float = 30.0
     # one back-off or one backtrack hop that takes longer is stuck (or aims below the floor)
@@ -403,10 +415,16 @@ class TraversalController:
         airway's reference point cuts the corner; the airway's ancestors (their distal
         bifurcation, when still seen more than ``waypoint_pass_mm`` ahead) come first, so the
         tip follows the centerline polyline through the bifurcations. A bifurcation predicted
-        no nearer than the airway's own reference point is not aimed at: the way into an
-        airway passes its parent's end before any of its own lumen, so such a waypoint is a
-        mis-estimate (a network tends to place a bronchus's end too far ahead when a side
-        branch leaves steeply near the tip, and aiming there drives the tip into the spur).
+        more than ``waypoint_slack_mm`` beyond the airway's own reference point is not aimed
+        at: the way into an airway passes its parent's end before any of its own lumen, so
+        such a waypoint is a mis-estimate (a network tends to place a bronchus's end too far
+        ahead when a side branch leaves steeply near the tip, and aiming there drives the tip
+        into the spur). Within the slack the two points are the same place as far as the
+        network can tell, and the bifurcation is the safer aim: steering at a side branch's
+        point from 20-30 mm back presses the tip onto the parent's wall on that side, where
+        the view is wall and the branch is lost at its mouth. The slack holds while the
+        bifurcation is more than ``waypoint_slack_beyond_mm`` ahead; nearer, the turn into
+        the side branch has to begin.
         """
         cfg = self.config
         target = pred.reference_cam_mm[airway]
@@ -420,7 +438,9 @@ class TraversalController:
             if pred.visible(bid, cfg.visible_threshold) and \
                     pred.sub_visible(bid, cfg.visible_threshold):
                 p = pred.reference_cam_mm[bid]
-                if p[2] > 0 and cfg.waypoint_pass_mm < float(np.linalg.norm(p)) < target_mm:
+                p_mm = float(np.linalg.norm(p))
+                slack = cfg.waypoint_slack_mm if p_mm > cfg.waypoint_slack_beyond_mm else 0.0
+                if p[2] > 0 and cfg.waypoint_pass_mm < p_mm < target_mm + slack:
                     return p
         return target
 
@@ -532,6 +552,8 @@ class TraversalController:
                 return self._give_up(f"lost for {cfg.max_search_mm:g} mm of retraction", events)
             elif now - s.search_since_s > cfg.max_search_s:  # e.g. fully retracted
                 return self._give_up(f"lost for {cfg.max_search_s:g} s of searching", events)
+            elif s.search_from_mm - robot.insertion_mm > cfg.search_relax_after_mm:
+                return self._out(-cfg.search_velocity_mm_s, (0.0, 0.0), events, robot)
             else:
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
         if not seen:

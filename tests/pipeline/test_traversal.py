@@ -124,10 +124,11 @@ def test_advances_toward_the_reference_point_and_switches_near_the_bifurcation()
     assert out.yaw_rad == pytest.approx(0.0)
 
 
-def test_a_bifurcation_predicted_beyond_the_airway_itself_is_not_steered_at():
-    """The way into an airway passes its parent's end first; a parent's end predicted no
-    nearer than the airway's own point (a main bronchus's end put far ahead while a side
-    branch leaves steeply at the tip) would drive the tip into the spur."""
+def test_a_bifurcation_predicted_well_beyond_the_airway_itself_is_not_steered_at():
+    """The way into an airway passes its parent's end first; a parent's end predicted more
+    than the slack beyond the airway's own point (a main bronchus's end put far ahead while
+    a side branch leaves steeply at the tip) would drive the tip into the spur. Within the
+    slack the two are the same place to the network, and the bifurcation stays the aim."""
     tree = small_tree()
     c = TraversalController(tree, plan_route(tree))
     c.step(prediction(0.0, {0: (0, 0, 30.0), 1: (-8, 0, 45.0)}, {0}), reading(0.0, 70.0))
@@ -138,6 +139,36 @@ def test_a_bifurcation_predicted_beyond_the_airway_itself_is_not_steered_at():
     # inconsistent: the trachea's end 20 mm ahead, RMB's point only 12 mm away
     out = c.step(prediction(0.2, {0: (0, 0, 20.0), 1: (-6, 0, 10.0)}, {0}), reading(0.2, 72.0))
     assert out.yaw_rad == pytest.approx(ControllerConfig().steering_gain * math.atan2(-6, 10))
+    # within the slack: the trachea's end 14 mm ahead, RMB's point 12.5 mm away (< 14 + 4)
+    assert ControllerConfig().waypoint_slack_mm == pytest.approx(4.0)
+    out = c.step(prediction(0.3, {0: (0, 0, 14.0), 1: (-6, 0, 11.0)}, {0}), reading(0.3, 73.0))
+    assert out.yaw_rad == pytest.approx(0.0)
+    # near the bifurcation (no more than 12 mm ahead) the turn has to begin: no slack there
+    assert ControllerConfig().waypoint_slack_beyond_mm == pytest.approx(12.0)
+    out = c.step(prediction(0.4, {0: (0, 0, 10.0), 1: (-6, 0, 6.0)}, {0}), reading(0.4, 74.0))
+    assert out.yaw_rad == pytest.approx(ControllerConfig().steering_gain * math.atan2(-6, 6))
+    # and the slack is a setting: without it that waypoint is a mis-estimate again
+    c = TraversalController(tree, plan_route(tree), ControllerConfig(waypoint_slack_mm=0.0))
+    c.step(prediction(0.0, {0: (0, 0, 30.0), 1: (-8, 0, 45.0)}, {0}), reading(0.0, 70.0))
+    out = c.step(prediction(0.1, {0: (0, 0, 14.0), 1: (-6, 0, 11.0)}, {0}), reading(0.1, 71.0))
+    assert out.yaw_rad == pytest.approx(ControllerConfig().steering_gain * math.atan2(-6, 11))
+
+
+def test_a_long_search_relaxes_the_bend_it_holds():
+    """A turn that lost the airway leaves the tip bent toward the wall; held all the way
+    back, the camera sees only wall. After 10 mm of retraction the bend is relaxed."""
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree), ControllerConfig(lost_after_s=0.3))
+    assert ControllerConfig().search_relax_after_mm == pytest.approx(10.0)
+    c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 50.0, pitch=0.4))
+    c.step(prediction(0.1, {}), reading(0.1, 50.0, pitch=0.4))
+    out = c.step(prediction(0.5, {}), reading(0.5, 50.0, pitch=0.4))
+    assert out.mode == Mode.SEARCH and out.pitch_rad == pytest.approx(0.4)  # bend held
+    out = c.step(prediction(1.5, {}), reading(1.5, 45.0, pitch=0.4))
+    assert out.mode == Mode.SEARCH and out.pitch_rad == pytest.approx(0.4)  # 5 mm: held
+    out = c.step(prediction(3.5, {}), reading(3.5, 39.0, pitch=0.4))
+    assert out.mode == Mode.SEARCH and out.insertion_velocity_mm_s < 0
+    assert (out.pitch_rad, out.yaw_rad) == (0.0, 0.0)  # 11 mm back: relaxed
 
 
 def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search_not_counting_pauses():
