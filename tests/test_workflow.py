@@ -77,6 +77,17 @@ def _wait(wf: Workflow, step: Step, *statuses: StepStatus, timeout_s: float = 60
     pytest.fail(f"{step.value} did not reach {statuses}: {wf.snapshot().step(step)}")
 
 
+def _wait_for(condition, timeout_s: float = 90.0):
+    """``condition()``'s first truthy value, polled until ``timeout_s`` of wall time."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.02)
+    pytest.fail(f"not reached in {timeout_s} s")
+
+
 def _to_model(wf: Workflow, phantom_dir: Path) -> None:
     wf.load_ct_path(OP, str(phantom_dir / "dicom"))
     assert _wait(wf, Step.LOAD_CT, StepStatus.DONE, StepStatus.FAILED).status is StepStatus.DONE
@@ -203,14 +214,19 @@ def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, f
     wf = _wf(tmp_path, phantom_dir, backend)
     _to_model(wf, phantom_dir)
     assert wf.start_drive(OP)
-    time.sleep(4.0)
+    (events,) = _wait_for(lambda: list((tmp_path / "sessions").glob("*/events.jsonl")))
+
+    def kinds() -> list[str]:
+        return [json.loads(line)["kind"] for line in events.read_text().splitlines()]
+
+    # count perceived frames, not wall-clock seconds: a busy host perceives fewer per second
+    _wait_for(lambda: len(seen) >= 7 and (paced or "watchdog" in kinds()))
     drive = wf.snapshot().drive
     wf.stop_drive(OP)
     _wait(wf, Step.DRIVE, StepStatus.DONE, StepStatus.FAILED)
-    gaps = np.diff(seen[1:])  # simulated seconds between the frames it perceived
-    assert len(gaps) >= 5
-    (events,) = (tmp_path / "sessions").glob("*/events.jsonl")
-    kinds = [json.loads(line)["kind"] for line in events.read_text().splitlines()]
+    gaps = np.diff(seen[1:7])  # simulated seconds between the first frames it perceived
+    assert len(gaps) == 5
+    kinds = kinds()
     if paced:  # the world never ran more than 1/15 s past what the autopilot saw: no stop
         assert "watchdog" not in kinds and drive.state == "running", (kinds, drive)
         # it perceived at least 15 times per simulated second: the moments it took a frame
