@@ -30,7 +30,11 @@ knows no device) and returns a command:
   within ``turn_settled_rad``, for at most ``turn_hold_s``) before it retracts;
 - *go back*: to reach the next landmark through a parent, retract (bending relaxed) until the
   insertion depth is ``backtrack_margin_mm`` shallower than where the scope entered the airway
-  it is leaving (the robot's own insertion reading), and the next airway is in view;
+  it is leaving (the robot's own insertion reading), and the next airway is in view; or, in
+  one hop, until the bifurcation to take is in view ahead with the way on, unless the
+  insertion says the tip is still past that bifurcation (deeper than where it was reckoned
+  to be when the scope switched out of that airway: a view of the way on from a deeper airway
+  is a misreading, and taking it would put the scope on the wrong step);
 - *wall contact* stops and backs off ``backoff_mm``; a stuck robot backs off further; after
   ``max_stuck`` stuck events the survey aborts;
 - *give up* an airway that the scope cannot get on in: after ``max_contacts`` wall contacts
@@ -217,6 +221,9 @@ class _State:
     step: int = 0
     mode: Mode = Mode.ADVANCE
     entry_mm: dict[int, float] = field(default_factory=dict)
+    # per airway entered: the insertion at which the tip reaches its parent's bifurcation, as
+    # reckoned at the switch (insertion then plus the bifurcation's predicted distance)
+    junction_mm: dict[int, float] = field(default_factory=dict)
     last_seen_s: float = 0.0
     resume_mode: Mode = Mode.ADVANCE
     backoff_to_mm: float = 0.0
@@ -393,6 +400,17 @@ class TraversalController:
         p = pred.reference_cam_mm[junction]
         return p[2] > 0 and float(np.linalg.norm(p)) >= cfg.backtrack_view_mm
 
+    def _past_junction(self, junction: int, robot: RobotReading) -> bool:
+        """The robot's insertion puts the tip beyond ``junction``'s bifurcation: deeper than
+        where it was reckoned, at the switch out of ``junction``, to reach it (the network
+        judges that distance well from far away; near it, or from inside another airway, a
+        view of the way on can be wrong)."""
+        child = self.current_id
+        while child is not None and self.tree[child].parent_id != junction:
+            child = self.tree[child].parent_id
+        at = self._s.junction_mm.get(child) if child is not None else None
+        return at is not None and robot.insertion_mm > at + _AT_MM
+
     def _name(self, airway: int) -> str:
         return self.route.names.get(airway, str(airway))
 
@@ -524,7 +542,8 @@ class TraversalController:
             fwd_k = self._next_descent()
             junction = self.route.ids[fwd_k - 1] if fwd_k is not None else None
             if junction is not None and self._junction_in_view(pred, junction,
-                                                               self.route.ids[fwd_k]):
+                                                               self.route.ids[fwd_k]) \
+                    and not self._past_junction(junction, robot):
                 s.step = fwd_k - 1  # out far enough: the way on is in view
             else:
                 leave_at = max(s.entry_mm.get(cur, 0.0) - cfg.backtrack_margin_mm,
@@ -584,6 +603,7 @@ class TraversalController:
             s.step += 1
             s.contact_count = 0
             s.entry_mm[nxt] = robot.insertion_mm
+            s.junction_mm[nxt] = robot.insertion_mm + ref_mm
             s.step_since_s = s.driven_s
             s.last_seen_s = now
             events.append(("switch", f"into {self.route.names.get(nxt, nxt)}"))

@@ -341,6 +341,25 @@ def test_reaching_a_landmark_turns_round_and_backtracks_until_the_way_on_is_in_v
     assert "RUL" in c.landmarks_reached
 
 
+def test_a_view_of_the_way_on_from_past_its_bifurcation_is_not_taken():
+    """Backing out of the RUL to go on into the LMB: a frame that shows the trachea's
+    bifurcation and the LMB while the insertion puts the tip beyond the carina (reckoned at
+    the switch into the RMB: 70 mm in, the carina 30 mm ahead) is a misreading; the scope
+    keeps retracting, and the same view from in front of the carina is taken."""
+    tree = small_tree()
+    c = TraversalController(tree, plan_route(tree, ("RUL", "LUL")))
+    _drive_to_rul(c)  # into the RMB at 70 mm, the carina predicted 30 mm ahead: at 100 mm
+    out = c.step(prediction(0.2, {3: (0, 0, 10.0)}, {3}), reading(0.2, 115.0))
+    assert out.mode == Mode.BACKTRACK
+    way_on = prediction(0.3, {0: (0, 0, 15.0), 2: (8, 0, 30.0)}, {0})
+    out = c.step(way_on, reading(0.3, 108.0))  # 8 mm past the carina by the insertion
+    assert out.mode == Mode.BACKTRACK and out.insertion_velocity_mm_s < 0
+    assert c.current_id == 3 and not any(k == "back" for k, _ in out.events)
+    out = c.step(replace(way_on, t_s=0.4), reading(0.4, 99.0))  # in front of it
+    assert out.events == (("back", "back in Trachea"), ("switch", "into LMB"))
+    assert out.mode == Mode.ADVANCE and c.current_id == 2
+
+
 def test_blocked_looking_down_a_landmark_airway_within_reach_counts_it_reached():
     """A bronchus leaving at a right angle: pressed into its mouth, the scope sees its end
     12 mm ahead but not the bifurcation round the bend; it has got as far as it goes."""
