@@ -25,7 +25,11 @@ knows no device) and returns a command:
   Seen and lost have two thresholds (hysteresis): an airway comes into view at
   ``visible_threshold`` and, while the scope advances in it, stays in view until its
   probability falls below ``lost_threshold`` for ``lost_after_s``, so a probability that
-  wavers about one threshold does not make the scope retract and advance in turn. Lost in
+  wavers about one threshold does not make the scope retract and advance in turn. Lost with
+  its reference point last seen at least ``coast_min_ahead_mm`` ahead near the axis, the
+  scope first goes on blind, at the contact speed, for ``coast_mm``: a network can lose every
+  airway for a few frames a few millimetres short of a bifurcation, and retracting then makes
+  a cycle of losing and finding it that never gets through. Lost in
   mid-turn, the scope first holds still and finishes the bend last commanded (until it is
   within ``turn_settled_rad``, for at most ``turn_hold_s``) before it retracts;
 - *go back*: to reach the next landmark through a parent, retract (bending relaxed) until the
@@ -195,6 +199,14 @@ class ControllerConfig:
     # a search that has retracted this far without finding the airway relaxes the bend: the
     # bend held from a turn that lost it points the camera at the wall all the way back
     search_relax_after_mm: float = 10.0
+    # the airway followed drops out of view while advancing toward a reference point seen
+    # well ahead (at least coast_min_ahead_mm) and near the axis: go on blind at the contact
+    # speed for coast_mm before calling it lost; near a bifurcation a network can lose every
+    # airway for a few frames while the lumen it saw is plainly still there (a point seen
+    # nearer may be a side branch's mouth, with the wall straight ahead)
+    coast_mm: float = 4.0
+    coast_min_ahead_mm: float = 10.0
+    coast_max_angle_rad: float = math.radians(25.0)
     max_contacts: int = 12
     max_airway_s: float = 30.0
     # one back-off or one backtrack hop that takes longer is stuck (or aims below the floor)
@@ -225,6 +237,7 @@ class _State:
     # reckoned at the switch (insertion then plus the bifurcation's predicted distance)
     junction_mm: dict[int, float] = field(default_factory=dict)
     last_seen_s: float = 0.0
+    coast_until_mm: float = -math.inf  # lost while advancing: go on blind up to this insertion
     resume_mode: Mode = Mode.ADVANCE
     backoff_to_mm: float = 0.0
     retract_since_s: float = 0.0  # driven_s when the current backoff or backtrack began
@@ -291,6 +304,7 @@ class TraversalController:
         # never below the insertion floor: a target it cannot reach would retract forever
         s.backoff_to_mm = max(robot.insertion_mm - mm, self.config.min_insertion_mm)
         s.retract_since_s = s.driven_s
+        s.coast_until_mm = -math.inf  # what stopped it is there: no blind advance back into it
 
     def _give_up(self, reason: str, events: list) -> ControllerOutput:
         """Leave out the landmarks in the current airway's subtree and go back to its parent
@@ -576,7 +590,14 @@ class TraversalController:
             else:
                 return self._out(-cfg.search_velocity_mm_s, None, events, robot)
         if not seen:
-            if now - s.last_seen_s >= cfg.lost_after_s and not self._turning(held, robot, now):
+            turning = self._turning(held, robot, now)
+            coasting = not turning and robot.insertion_mm < s.coast_until_mm - _AT_MM
+            if coasting:  # the lumen seen ahead is still there: go on toward it, slowly
+                s.bend_target = held
+                return self._out(cfg.velocity_mm_s * cfg.contact_velocity_fraction, held,
+                                 events, robot)
+            if now - s.last_seen_s >= cfg.lost_after_s and not turning:
+                s.coast_until_mm = -math.inf
                 s.mode = Mode.SEARCH
                 s.search_from_mm = robot.insertion_mm
                 s.search_since_s = now
@@ -609,10 +630,22 @@ class TraversalController:
             events.append(("switch", f"into {self.route.names.get(nxt, nxt)}"))
             cur = nxt
         v, bend = self._steer(pred, cur, robot)
+        s.coast_until_mm = self._coast_limit(pred, cur, robot)
         if robot.contact:  # sliding along the wall: slow down, keep turning
             v *= cfg.contact_velocity_fraction
         s.bend_target = bend
         return self._out(v, bend, events)
+
+    def _coast_limit(self, pred: AirwayPrediction, airway: int, robot: RobotReading) -> float:
+        """The insertion up to which the scope may go on blind should ``airway`` drop out of
+        view next: ``coast_mm`` on, if its reference point is well ahead near the axis."""
+        cfg = self.config
+        p = np.asarray(pred.reference_cam_mm[airway], dtype=np.float64)
+        dist = float(np.linalg.norm(p))
+        if not (dist >= cfg.coast_min_ahead_mm and p[2] > 0) \
+                or math.acos(min(1.0, p[2] / dist)) > cfg.coast_max_angle_rad:
+            return -math.inf
+        return robot.insertion_mm + cfg.coast_mm
 
     def _turning(self, target: tuple[float, float] | None, robot: RobotReading,
                  now: float) -> bool:

@@ -158,7 +158,8 @@ def test_a_long_search_relaxes_the_bend_it_holds():
     """A turn that lost the airway leaves the tip bent toward the wall; held all the way
     back, the camera sees only wall. After 10 mm of retraction the bend is relaxed."""
     tree = small_tree()
-    c = TraversalController(tree, plan_route(tree), ControllerConfig(lost_after_s=0.3))
+    c = TraversalController(tree, plan_route(tree),
+                            ControllerConfig(lost_after_s=0.3, coast_mm=0.0))
     assert ControllerConfig().search_relax_after_mm == pytest.approx(10.0)
     c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 50.0, pitch=0.4))
     c.step(prediction(0.1, {}), reading(0.1, 50.0, pitch=0.4))
@@ -173,7 +174,7 @@ def test_a_long_search_relaxes_the_bend_it_holds():
 
 def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search_not_counting_pauses():
     tree = small_tree()
-    cfg = ControllerConfig(lost_after_s=0.3, max_search_mm=20.0)
+    cfg = ControllerConfig(lost_after_s=0.3, max_search_mm=20.0, coast_mm=0.0)  # no coasting
     c = TraversalController(tree, plan_route(tree), cfg)
     c.step(prediction(0.0, {0: (0, 0, 40.0)}), reading(0.0, 30.0))
     out = c.step(prediction(0.1, {}), reading(0.1, 31.0))
@@ -202,6 +203,43 @@ def test_lost_airway_retracts_until_seen_again_then_aborts_after_max_search_not_
     t += 0.2
     out = c.step(prediction(t, {}), reading(t, 0.0))
     assert out.mode == Mode.ABORTED and "5 s of searching" in out.events[-1][1]
+
+
+def test_an_airway_lost_with_its_lumen_seen_ahead_is_followed_blind_a_little_first():
+    """Near a bifurcation the network can lose every airway for a few frames. Lost with its
+    reference point last seen 20 mm ahead on the axis, the scope goes on at the contact
+    speed for 4 mm before it calls the airway lost and retracts; with the point near (a
+    side branch's mouth, the wall ahead) or off to the side, it does not."""
+    tree = small_tree()
+    cfg = ControllerConfig(lost_after_s=0.3)
+    assert (cfg.coast_mm, cfg.coast_min_ahead_mm) == (4.0, 10.0)
+    c = TraversalController(tree, plan_route(tree), cfg)
+    c.step(prediction(0.0, {0: (0, 0, 20.0)}), reading(0.0, 50.0))
+    for t, ins in ((0.1, 50.5), (0.4, 52.0), (0.7, 53.9)):  # past lost_after_s, still going
+        out = c.step(prediction(t, {}), reading(t, ins))
+        assert out.mode == Mode.ADVANCE
+        assert out.insertion_velocity_mm_s == pytest.approx(
+            cfg.velocity_mm_s * cfg.contact_velocity_fraction)
+    out = c.step(prediction(0.8, {}), reading(0.8, 54.0))  # 4 mm on: lost
+    assert out.mode == Mode.SEARCH and out.insertion_velocity_mm_s < 0
+    # found again and lost with the point 7 mm ahead: it holds, then retracts
+    c.step(prediction(0.9, {0: (0, 0, 7.0)}), reading(0.9, 53.0))
+    assert c.step(prediction(1.0, {}), reading(1.0, 53.0)).insertion_velocity_mm_s == 0.0
+    assert c.step(prediction(1.3, {}), reading(1.3, 53.0)).mode == Mode.SEARCH
+    # seen 40 degrees off the axis: no blind advance, it holds and then retracts
+    c = TraversalController(tree, plan_route(tree), cfg)
+    off = c.step(prediction(0.0, {0: (16.8, 0, 20.0)}), reading(0.0, 50.0))
+    held = reading(0.1, 50.0, yaw=off.yaw_rad)
+    assert c.step(prediction(0.1, {}), held).insertion_velocity_mm_s == 0.0
+    assert c.step(prediction(0.4, {}), replace(held, t_s=0.4)).mode == Mode.SEARCH
+    # a wall met while going on blind ends the blind advance: back off, then hold
+    c = TraversalController(tree, plan_route(tree), cfg)
+    c.step(prediction(0.0, {0: (0, 0, 20.0)}), reading(0.0, 50.0))
+    assert c.step(prediction(0.1, {}), reading(0.1, 51.0)).insertion_velocity_mm_s > 0
+    hit = c.step(prediction(0.2, {}), reading(0.2, 51.5, contact=True, contact_force_n=0.2))
+    assert hit.mode == Mode.BACKOFF
+    out = c.step(prediction(0.3, {}), reading(0.3, 49.5))  # backed off 2 mm, still lost
+    assert out.mode == Mode.SEARCH and out.insertion_velocity_mm_s < 0  # 0.3 s: lost
 
 
 def test_lost_mid_turn_finishes_the_turn_before_retracting():
@@ -235,7 +273,8 @@ def test_seen_and_lost_have_two_thresholds():
     """Advancing, the airway stays in view while its probability wavers above
     lost_threshold; once lost, it must climb back to visible_threshold to count as found."""
     tree = small_tree()
-    cfg = ControllerConfig(visible_threshold=0.5, lost_threshold=0.3, lost_after_s=0.3)
+    cfg = ControllerConfig(visible_threshold=0.5, lost_threshold=0.3, lost_after_s=0.3,
+                           coast_mm=0.0)
     c = TraversalController(tree, plan_route(tree), cfg)
 
     def wavering(t, p):
