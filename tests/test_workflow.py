@@ -67,17 +67,7 @@ def _wf(tmp_path, phantom_dir, backend=None) -> Workflow:
     return wf
 
 
-def _wait(wf: Workflow, step: Step, *statuses: StepStatus, timeout_s: float = 60.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        v = wf.snapshot().step(step)
-        if v.status in statuses:
-            return v
-        time.sleep(0.02)
-    pytest.fail(f"{step.value} did not reach {statuses}: {wf.snapshot().step(step)}")
-
-
-def _wait_for(condition, timeout_s: float = 90.0):
+def _wait_for(condition, timeout_s: float = 90.0, why=lambda: "condition"):
     """``condition()``'s first truthy value, polled until ``timeout_s`` of wall time."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -85,7 +75,16 @@ def _wait_for(condition, timeout_s: float = 90.0):
         if value:
             return value
         time.sleep(0.02)
-    pytest.fail(f"not reached in {timeout_s} s")
+    pytest.fail(f"{why()}: not reached in {timeout_s} s")
+
+
+def _wait(wf: Workflow, step: Step, *statuses: StepStatus, timeout_s: float = 60.0):
+    def reached():
+        v = wf.snapshot().step(step)
+        return v if v.status in statuses else None
+
+    return _wait_for(reached, timeout_s,
+                     lambda: f"{step.value} did not reach {statuses}: {wf.snapshot().step(step)}")
 
 
 def _to_model(wf: Workflow, phantom_dir: Path) -> None:
@@ -216,17 +215,17 @@ def test_the_simulated_world_waits_for_a_slow_perceiver(tmp_path, phantom_dir, f
     assert wf.start_drive(OP)
     (events,) = _wait_for(lambda: list((tmp_path / "sessions").glob("*/events.jsonl")))
 
-    def kinds() -> list[str]:
+    def read_kinds() -> list[str]:
         return [json.loads(line)["kind"] for line in events.read_text().splitlines()]
 
     # count perceived frames, not wall-clock seconds: a busy host perceives fewer per second
-    _wait_for(lambda: len(seen) >= 7 and (paced or "watchdog" in kinds()))
+    _wait_for(lambda: len(seen) >= 7 and (paced or "watchdog" in read_kinds()))
     drive = wf.snapshot().drive
     wf.stop_drive(OP)
     _wait(wf, Step.DRIVE, StepStatus.DONE, StepStatus.FAILED)
     gaps = np.diff(seen[1:7])  # simulated seconds between the first frames it perceived
     assert len(gaps) == 5
-    kinds = kinds()
+    kinds = read_kinds()
     if paced:  # the world never ran more than 1/15 s past what the autopilot saw: no stop
         assert "watchdog" not in kinds and drive.state == "running", (kinds, drive)
         # it perceived at least 15 times per simulated second: the moments it took a frame
